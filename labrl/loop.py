@@ -1,0 +1,333 @@
+"""Algorithm 1 of the paper: online Q-learning with a reservoir as the Q-function.
+
+``train()`` runs the episodes of a recipe on an open backend and records
+them in a run directory; ``evaluate()`` plays frozen weights (the paper's
+Fig. 4c). Both share ``play_episode()``, the one function that knows how an
+episode starts and ends (gymnasium >= 1.0: ``terminated`` does not
+bootstrap, ``truncated`` at the time limit does).
+
+Per step (Algorithm 1)::
+
+    v_n  = reservoir(encode(s_n))                 Eq. (1)-(2), node states
+    a_n  = argmax_a w_a . v_n, or random w.p. eps Eq. (3)
+    s_{n+1}, r_{n+1} = env.step(a_n)
+    v_{n+1} = reservoir(encode(s_{n+1}))
+    memory <- (v_n, a_n, r_{n+1}, v_{n+1}, terminated)
+    Eq. (4) over a minibatch of 256 from memory, sample by sample
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from labrl.agent import LinearQAgent, epsilon_at, initial_weights
+from labrl.backend import ReservoirBackend
+from labrl.encoding import InputEncoder, make_mask, observation_bounds, task_family
+from labrl.errors import DivergenceError, InputError
+from labrl.recipe import Recipe
+from labrl.replay import ReplayMemory
+from labrl.runs import EPISODE_COLUMNS, RunDirectory, moving_average, summarise
+
+EpisodeCallback = Callable[[dict[str, Any]], None]
+
+
+# -- the task -----------------------------------------------------------------
+def make_env(recipe: Recipe) -> gym.Env:
+    """``gymnasium.make(env.id, **env.kwargs)``, checked for Box observations and Discrete actions."""
+    env_id = recipe.env.id
+    try:
+        with warnings.catch_warnings():
+            # The paper's tasks are the v0 versions; gymnasium flags them as out of date.
+            warnings.filterwarnings("ignore", message=".*is out of date.*")
+            env = gym.make(env_id, **recipe.env.kwargs)
+    except gym.error.Error as exc:
+        raise InputError(f"env.id: cannot make task {env_id!r}: {exc}") from None
+    except TypeError as exc:
+        raise InputError(f"env.kwargs: {env_id} does not accept them: {exc}") from None
+    except ImportError as exc:
+        raise InputError(
+            f"env.id: task {env_id!r} needs a package that is missing: {exc}"
+        ) from None
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        env.close()
+        raise InputError(
+            f"env.id: {env_id} has a {type(env.action_space).__name__} action space; "
+            "the linear Q readout needs a Discrete one"
+        )
+    if not isinstance(env.observation_space, gym.spaces.Box):
+        env.close()
+        raise InputError(
+            f"env.id: {env_id} has a {type(env.observation_space).__name__} observation "
+            "space; a Box is needed"
+        )
+    return env
+
+
+def make_encoder(recipe: Recipe, env: gym.Env) -> InputEncoder:
+    """Eq. (1) for this task: bounds from the recipe or the task, mask from ``mask_seed``."""
+    space = env.observation_space
+    low, high = observation_bounds(
+        recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
+    )
+    res = recipe.reservoir
+    mask = make_mask(low.size, res.nodes, res.mask_seed)
+    return InputEncoder(mask, res.input_scale, res.input_bias, low, high)
+
+
+def standard_score(env_id: str) -> Callable[[int, float], float]:
+    """The task's standard score of an episode from (steps, summed training reward).
+
+    CartPole: steps balanced (whatever reward shaping trains); MountainCar:
+    -steps. Other tasks: the summed reward as the environment gives it.
+    """
+    family = task_family(env_id)
+    if family == "CartPole":
+        return lambda steps, reward: float(steps)
+    if family == "MountainCar":
+        return lambda steps, reward: -float(steps)
+    return lambda steps, reward: float(reward)
+
+
+@dataclass
+class Seeds:
+    """The one seeding block: every generator of a run derives from ``run.seed``."""
+
+    seed: int
+
+    def generator(self, stream: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(stream,)))
+
+    def weights(self) -> np.random.Generator:
+        return self.generator(0)
+
+    def agent(self) -> np.random.Generator:
+        return self.generator(1)
+
+    def backend(self) -> np.random.Generator:
+        return self.generator(2)
+
+    def env_reset_seed(self, episode: int) -> int:
+        """Seed of ``env.reset`` for episode ``episode``, so any episode can be replayed."""
+        ss = np.random.SeedSequence(self.seed, spawn_key=(3, episode))
+        return int(ss.generate_state(1)[0])
+
+
+# -- one episode ---------------------------------------------------------------
+def play_episode(
+    env: gym.Env,
+    encoder: InputEncoder,
+    backend: ReservoirBackend,
+    agent: LinearQAgent,
+    epsilon: float,
+    reset_seed: int,
+    memory: ReplayMemory | None = None,
+    batch: int = 0,
+    learn_start: int = 0,
+) -> tuple[int, float]:
+    """Play one episode; learn from ``memory`` when it is given. Returns (steps, reward sum).
+
+    Raises:
+        DivergenceError: the weights became non-finite.
+    """
+    obs, _ = env.reset(seed=reset_seed)
+    backend.reset()
+    encode, respond, act, step = encoder.encode, backend.respond, agent.act, env.step
+    v = respond(encode(obs))
+    steps, reward_sum = 0, 0.0
+    while True:
+        action = act(v, epsilon)
+        obs, reward, terminated, truncated, _ = step(action)
+        v_next = respond(encode(obs))
+        steps += 1
+        reward_sum += reward
+        if memory is not None:
+            memory.add(v, action, reward, v_next, terminated)
+            if memory.size >= learn_start and not agent.learn(memory, batch):
+                raise DivergenceError(
+                    f"the readout weights became NaN/inf at step {steps}; "
+                    "lower agent.alpha or check the node scale"
+                )
+        if terminated or truncated:
+            return steps, reward_sum
+        v = v_next
+
+
+# -- training ---------------------------------------------------------------------
+def train(
+    recipe: Recipe,
+    backend: ReservoirBackend,
+    run_dir: RunDirectory,
+    on_episode: EpisodeCallback | None = None,
+    resume: bool = False,
+) -> dict[str, Any]:
+    """Algorithm 1: train the readout for ``recipe.run.episodes`` episodes.
+
+    Each finished episode is appended to episodes.csv, its weights are
+    checkpointed, and the full state is saved for ``--resume``. The backend
+    must be open; closing it is the caller's job (it owns the instruments).
+
+    Returns:
+        the summary (solved_at, best_ma100, ...) of the episodes so far.
+    """
+    env = make_env(recipe)
+    try:
+        encoder = make_encoder(recipe, env)
+        seeds = Seeds(recipe.run.seed)
+        ag, run = recipe.agent, recipe.run
+        weights = initial_weights(
+            seeds.weights(), int(env.action_space.n), backend.n_nodes, ag.weight_init
+        )
+        agent = LinearQAgent(weights, ag.alpha, ag.gamma, seeds.agent(), ag.update)
+        memory = ReplayMemory(ag.memory, backend.n_nodes)
+        learn_start = ag.learn_start or ag.batch
+        score = standard_score(recipe.env.id)
+        first, total_steps = 0, 0
+
+        if resume and (state := run_dir.load_state()) is not None:
+            first, total_steps = state["episode"], state["total_steps"]
+            agent.weights[:] = state["weights"]
+            agent.rng.bit_generator.state = state["agent_rng"]
+            memory.load_state(state["memory"])
+            backend.set_state(state["backend"])
+            if not np.array_equal(state["mask"], encoder.mask):
+                raise InputError(f"{run_dir.path}: the recipe's input mask differs from the run's")
+        run_dir.truncate_episodes(first)
+        last_save = time.monotonic()
+
+        for episode in range(first, run.episodes):
+            epsilon = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
+            t0 = time.perf_counter()
+            steps, reward_sum = play_episode(
+                env, encoder, backend, agent, epsilon, seeds.env_reset_seed(episode),
+                memory, ag.batch, learn_start,
+            )  # fmt: skip
+            total_steps += steps
+            row = dict(
+                zip(
+                    EPISODE_COLUMNS,
+                    [episode + 1, score(steps, reward_sum), steps, round(epsilon, 6),
+                     reward_sum, round(time.perf_counter() - t0, 6), total_steps],
+                    strict=True,
+                )
+            )  # fmt: skip
+            row.update(backend.episode_stats())
+            # Record, then checkpoint, then state: rows past the saved state are
+            # dropped on resume and re-played, bit for bit on a simulated backend.
+            run_dir.append_episode(row)
+            if (episode + 1) % run.checkpoint_every == 0 or episode + 1 == run.episodes:
+                run_dir.save_checkpoint(episode + 1, agent.weights)
+            now = time.monotonic()
+            if now - last_save >= run.state_interval_s or episode + 1 == run.episodes:
+                run_dir.save_state(
+                    {
+                        "episode": episode + 1,
+                        "total_steps": total_steps,
+                        "weights": agent.weights,
+                        "agent_rng": agent.rng.bit_generator.state,
+                        "memory": memory.state(),
+                        "backend": backend.get_state(),
+                        "mask": encoder.mask,
+                    }
+                )
+                last_save = now
+            if on_episode is not None:
+                on_episode(row)
+    finally:
+        env.close()
+    return summary_of(recipe, run_dir, status="completed")
+
+
+def evaluate(
+    recipe: Recipe,
+    backend: ReservoirBackend,
+    weights: np.ndarray,
+    run_dir: RunDirectory,
+    episodes: int,
+    epsilon: float | None = None,
+    on_episode: EpisodeCallback | None = None,
+) -> dict[str, Any]:
+    """Play ``episodes`` episodes with frozen ``weights`` (no updates; Fig. 4c)."""
+    env = make_env(recipe)
+    try:
+        encoder = make_encoder(recipe, env)
+        seeds = Seeds(recipe.run.seed)
+        eps = recipe.agent.eval_epsilon if epsilon is None else epsilon
+        expected = (int(env.action_space.n), backend.n_nodes)
+        if weights.shape != expected:
+            raise InputError(
+                f"checkpoint weights have shape {weights.shape}, the task and reservoir need "
+                f"{expected}"
+            )
+        agent = LinearQAgent(weights.copy(), recipe.agent.alpha, recipe.agent.gamma, seeds.agent())
+        score = standard_score(recipe.env.id)
+        total_steps = 0
+        for episode in range(episodes):
+            t0 = time.perf_counter()
+            steps, reward_sum = play_episode(
+                env, encoder, backend, agent, eps, seeds.env_reset_seed(episode)
+            )
+            total_steps += steps
+            row = dict(
+                zip(
+                    EPISODE_COLUMNS,
+                    [episode + 1, score(steps, reward_sum), steps, eps, reward_sum,
+                     round(time.perf_counter() - t0, 6), total_steps],
+                    strict=True,
+                )
+            )  # fmt: skip
+            row.update(backend.episode_stats())
+            run_dir.append_episode(row)
+            if on_episode is not None:
+                on_episode(row)
+    finally:
+        env.close()
+    return summary_of(recipe, run_dir, status="completed")
+
+
+def reward_threshold(env_id: str) -> float | None:
+    """gymnasium's ``reward_threshold`` of the task's spec (CartPole-v0 195, MountainCar-v0 -110)."""
+    try:
+        return gym.spec(env_id).reward_threshold
+    except gym.error.Error:
+        return None
+
+
+def summary_of(recipe: Recipe, run_dir: RunDirectory, status: str, **extra: Any) -> dict[str, Any]:
+    """summary.json content from the episodes recorded so far."""
+    returns = run_dir.returns()
+    return summarise(
+        returns,
+        reward_threshold(recipe.env.id),
+        env_id=recipe.env.id,
+        backend=recipe.backend.kind,
+        seed=recipe.run.seed,
+        status=status,
+        **extra,
+    )
+
+
+def ma100_last(returns: list[float]) -> float:
+    """Mean of the last (up to) 100 returns, for progress displays."""
+    tail = returns[-100:]
+    return float(np.mean(tail)) if tail else float("nan")
+
+
+__all__ = [
+    "evaluate",
+    "make_encoder",
+    "make_env",
+    "ma100_last",
+    "moving_average",
+    "play_episode",
+    "reward_threshold",
+    "standard_score",
+    "summary_of",
+    "train",
+]

@@ -1,0 +1,140 @@
+"""Compiled Eq. (4) over a minibatch: the training hot path.
+
+Eq. (4), applied to each sampled transition in turn with the weights as
+they stand (not averaged over the minibatch: PAPER_NOTES.md measured that
+the averaged step does not learn):
+
+    w_a += alpha [r + gamma max_b w_b . v' - w_a . v] v,   a = a_j
+
+Terminated transitions do not bootstrap (the max term is dropped). The
+kernels work on float32 rows gathered by index straight from the replay
+memory, with contiguous inner loops that numba vectorises; they allocate
+nothing per call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
+    acc = np.float32(0.0)
+    for i in range(v.shape[0]):
+        acc += w[i] * v[i]
+    return acc
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def sequential_update(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> bool:
+    """Eq. (4) for transitions ``index[0], index[1], ...`` in order; in place.
+
+    Returns False if a weight became non-finite (divergence).
+    """
+    n_actions = weights.shape[0]
+    n = weights.shape[1]
+    alpha32 = np.float32(alpha)
+    gamma32 = np.float32(gamma)
+    for j in range(index.shape[0]):
+        k = index[j]
+        vk = v[k]
+        target = reward[k]
+        if not terminated[k]:
+            vn = v_next[k]
+            best = _dot(weights[0], vn)
+            for b in range(1, n_actions):
+                q = _dot(weights[b], vn)
+                if q > best:
+                    best = q
+            target += gamma32 * best
+        a = action[k]
+        wa = weights[a]
+        step = alpha32 * (target - _dot(wa, vk))
+        for i in range(n):
+            wa[i] += step * vk[i]
+    ok = True
+    for b in range(n_actions):
+        for i in range(n):
+            if not np.isfinite(weights[b, i]):
+                ok = False
+    return ok
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def mean_update(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+    scratch: np.ndarray,
+) -> bool:
+    """Eq. (4) averaged over the minibatch: every error from the same weights, one step.
+
+    ``scratch`` is a float32 array shaped like ``weights``. Kept for the
+    ablation in PAPER_NOTES.md; the paper's procedure is ``sequential_update``.
+    """
+    n_actions = weights.shape[0]
+    n = weights.shape[1]
+    scratch[:] = 0.0
+    for j in range(index.shape[0]):
+        k = index[j]
+        vk = v[k]
+        target = reward[k]
+        if not terminated[k]:
+            vn = v_next[k]
+            best = _dot(weights[0], vn)
+            for b in range(1, n_actions):
+                q = _dot(weights[b], vn)
+                if q > best:
+                    best = q
+            target += np.float32(gamma) * best
+        a = action[k]
+        err = target - _dot(weights[a], vk)
+        for i in range(n):
+            scratch[a, i] += err * vk[i]
+    scale = np.float32(alpha / index.shape[0])
+    ok = True
+    for b in range(n_actions):
+        for i in range(n):
+            weights[b, i] += scale * scratch[b, i]
+            if not np.isfinite(weights[b, i]):
+                ok = False
+    return ok
+
+
+def reference_sequential_update(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> np.ndarray:
+    """Plain float64 numpy version of ``sequential_update`` (for tests), returns new weights."""
+    w = weights.astype(np.float64)
+    for k in index:
+        target = float(reward[k])
+        if not terminated[k]:
+            target += gamma * float(np.max(w @ v_next[k].astype(np.float64)))
+        a = int(action[k])
+        w[a] += alpha * (target - w[a] @ v[k].astype(np.float64)) * v[k]
+    return w

@@ -1,0 +1,1 @@
+"""Simulated reservoirs (``sim``, ``dde``) and simulated instruments (``emulator``)."""

@@ -1,0 +1,345 @@
+"""``dde``: the paper's optoelectronic delay reservoir, Eq. (5)-(6), with feedback.
+
+The model (Kanno & Uchida 2022, Methods, Table 2)::
+
+    tau_L dx/dt = -(1 + tau_L/tau_H) x - y + beta cos^2[kappa x(t - tau) + (pi/4) u(t) + phi0] + xi(t)
+    tau_H dy/dt = x
+
+with (2 pi tau_L)^-1 = 12.5 GHz, (2 pi tau_H)^-1 = 0.625 MHz, tau = 239.6 ns
+(= T_m - theta), beta = 1, kappa = 0.9, phi0 = -pi/4, and white Gaussian
+noise <xi(t) xi(t')> = D delta(t - t') whose strength D the paper leaves
+open (default 0). The input u(t) is Eq. (2): node i's masked value u_i held
+for one node interval theta.
+
+Integration. A node interval is split into ``samples_per_node`` steps. Over
+each step the linear band-pass is advanced exactly (2x2 matrix exponential)
+for a forcing that varies linearly between its values at the step's ends;
+those values need x one delay earlier, which is already known because the
+delay is at least one step. The noise is integrated exactly too (its
+covariance over a step, Van Loan's method), so its effect does not depend on
+the step size. The remaining error is the first-order hold of the delayed
+forcing, second order in the step; at 8 samples per node the node states
+differ from a 64-sample run by about 1e-3 (tests/test_dde.py states the
+tolerance). The loop over steps is compiled (:mod:`sim_backend.dde_kernels`).
+
+State. The reservoir runs on from one input to the next, as the fibre loop
+does: x's history over the last delay and the high-pass state y carry over.
+``reset_mode: rest`` instead restarts it from rest at every ``reset()``
+(episode start). Rest is the fixed point with u = 0: x = 0 throughout the
+delay line and y = beta cos^2(phi0).
+
+Node states are x of Eq. (5), not normalised (DESIGN.md): the node's mean
+over its interval (``node_sampling: mean``) or x at its end (``end``).
+
+Batches. ``respond_batch(U)`` advances B reservoirs, independent of each other
+and of the one ``respond`` drives, in one compiled call. They start at rest
+on the first call; a call with a different B starts B new reservoirs from
+rest (the previous batch's histories are dropped).
+
+Example:
+    >>> from labrl.recipe import validate_recipe
+    >>> import numpy as np
+    >>> recipe = validate_recipe({"backend": {"kind": "dde"}})
+    >>> be = DdeBackend.from_recipe(recipe, np.random.default_rng(0))
+    >>> v = be.respond(np.zeros(600))
+    >>> v.shape, float(abs(v).max())
+    ((600,), 0.0)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
+from scipy import linalg
+
+from labrl.backend import ReservoirBackend
+from labrl.errors import InputError, RecipeError
+from sim_backend.dde_kernels import COEF_NAMES, advance, advance1
+
+
+class DdeSettings(BaseModel):
+    """Recipe section ``backend.dde``: the parameters of Eq. (5)-(6) (Table 2)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    lowpass_hz: float = Field(
+        12.5e9, gt=0, le=1e15, description="(2 pi tau_L)^-1, low-pass cutoff, Hz (Table 2: 12.5 GHz)"
+    )
+    highpass_hz: float = Field(
+        0.625e6, gt=0, description="(2 pi tau_H)^-1, high-pass cutoff, Hz (Table 2: 0.625 MHz)"
+    )
+    samples_per_node: int = Field(
+        8, ge=1, le=4096, description="integration steps per node interval theta"
+    )
+    delay_ns: float = Field(
+        239.6, gt=0, description="feedback delay tau, ns; at most T_m = N theta (Table 2: T_m - theta)"
+    )
+    feedback_strength: float = Field(
+        0.9, ge=-100, le=100, description="kappa, dimensionless (Table 2: 0.9; oscillates above ~1)"
+    )
+    gain: float = Field(1.0, ge=0, le=100, description="beta, dimensionless (Table 2: 1.0)")
+    phase_offset_rad: float = Field(
+        -math.pi / 4, ge=-10, le=10, description="phi0, MZM offset phase, rad (Table 2: -pi/4)"
+    )
+    noise_strength: float = Field(
+        0.0,
+        ge=0,
+        le=1e3,
+        description="D of <xi(t) xi(t')> = D delta(t - t'), ns (x's noise std is about sqrt(D / 2 tau_L))",
+    )
+    node_sampling: Literal["mean", "end"] = Field(
+        "mean", description="node state: mean of x over the node interval, or x at its end"
+    )
+    reset_mode: Literal["keep", "rest"] = Field(
+        "keep", description="at reset(): keep running (fibre loop) or restart from rest"
+    )
+
+    @field_validator("highpass_hz")
+    @classmethod
+    def _band_pass(cls, v: float, info: ValidationInfo) -> float:
+        low = info.data.get("lowpass_hz")
+        if low is not None and v >= low:
+            raise ValueError(f"highpass_hz must be below lowpass_hz ({low:g} Hz), got {v:g} Hz")
+        return v
+
+    @field_validator("delay_ns")
+    @classmethod
+    def _delay_fits(cls, v: float, info: ValidationInfo) -> float:
+        # Cross-check against the reservoir section (recipe.reservoir in the context).
+        reservoir = (info.context or {}).get("reservoir")
+        spn = info.data.get("samples_per_node")
+        if reservoir is None or spn is None:
+            return v
+        t_m = reservoir.nodes * reservoir.node_interval_ns
+        step = reservoir.node_interval_ns / spn
+        if v > t_m * (1 + 1e-12):
+            raise ValueError(
+                f"delay_ns must be at most T_m = nodes x node_interval_ns = {t_m:g} ns, got {v:g} ns"
+            )
+        if v < step * (1 - 1e-12):
+            raise ValueError(
+                "delay_ns must be at least one integration step, node_interval_ns / samples_per_node"
+                f" = {step:g} ns, got {v:g} ns"
+            )
+        return v
+
+
+class _Reservoirs:
+    """B reservoirs' dynamic state: x's ring buffer, its index, and y."""
+
+    __slots__ = ("hist", "pos", "y")
+
+    def __init__(self, hist: np.ndarray, pos: int, y: np.ndarray):
+        self.hist, self.pos, self.y = hist, pos, y
+
+    def history(self) -> np.ndarray:
+        """x over the last ``H - 1`` samples, oldest first, x now last: shape (H - 1, B)."""
+        size = self.hist.shape[0]
+        order = (self.pos + 2 + np.arange(size - 1)) % size
+        return self.hist[order].copy()
+
+
+class DdeBackend(ReservoirBackend):
+    """The delay-differential-equation reservoir of Eq. (5)-(6) (the paper's numerical model).
+
+    Shapes and units:
+        ``respond(u)``: u of Eq. (1), ``(N,)`` float, model units (MZM phase
+        ``(pi/4) u``) -> node states, ``(N,)`` float64, x of Eq. (5)
+        (dimensionless; 0 at rest, roughly in [-1, 1]).
+        ``respond_batch(U)``: ``(B, N) -> (B, N)``, B independent reservoirs.
+
+    Args:
+        recipe: the run's validated recipe (reservoir.nodes, node_interval_ns).
+        settings: :class:`DdeSettings`.
+        rng: the run's generator for xi(t); saved in ``get_state``.
+    """
+
+    name: ClassVar[str] = "dde"
+    Settings: ClassVar[type[BaseModel]] = DdeSettings
+    deterministic: ClassVar[bool] = True  # the noise is seeded: same seed, same run
+
+    def __init__(self, recipe: Any, settings: BaseModel, rng: np.random.Generator):
+        super().__init__(recipe, settings, rng)
+        res = recipe.reservoir
+        try:  # Settings built without the recipe's context: check them against it now.
+            settings = DdeSettings.model_validate(
+                settings.model_dump(), context={"reservoir": res}
+            )
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            key = "backend.dde." + ".".join(str(p) for p in err["loc"])
+            raise RecipeError(recipe.source, key, err["msg"]) from None
+        self.settings = settings
+        s = settings
+        self.theta_ns = res.node_interval_ns
+        self.spn = s.samples_per_node
+        self.dt_ns = self.theta_ns / self.spn
+        self.steps_per_input = self.n_nodes * self.spn
+        self.tau_l_ns = 1e9 / (2 * math.pi * s.lowpass_hz)
+        self.tau_h_ns = 1e9 / (2 * math.pi * s.highpass_hz)
+        delay_steps = s.delay_ns / self.dt_ns
+        self.di = int(math.floor(delay_steps + 1e-9))
+        frac = delay_steps - self.di
+        self.frac = 0.0 if frac < 1e-9 else frac
+        self.mean = s.node_sampling == "mean"
+        self.y_rest = s.gain * math.cos(s.phase_offset_rad) ** 2
+        self._coef, self._noise_x_std = self._coefficients()
+        self._noisy = s.noise_strength > 0
+        self._single = self._rest(1)
+        self._batch: _Reservoirs | None = None
+
+    # -- the exact step ----------------------------------------------------
+    def _coefficients(self) -> tuple[np.ndarray, float]:
+        """Step matrices of the band-pass for a first-order-hold forcing, and the noise's."""
+        s = self.settings
+        tl, th, dt = self.tau_l_ns, self.tau_h_ns, self.dt_ns
+        a = np.array([[-(1 + tl / th) / tl, -1 / tl], [1 / th, 0.0]])
+        bvec = np.array([1 / tl, 0.0])
+        # Augmented state (x, y, f, g) over the step in tau = t/dt: dz/dtau = dt (A z + b f),
+        # df/dtau = g, dg/dtau = 0, so f goes linearly from F0 to F0 + g = F1.
+        m = np.zeros((4, 4))
+        m[:2, :2] = a * dt
+        m[:2, 2] = bvec * dt
+        m[2, 3] = 1.0
+        e = linalg.expm(m)
+        phi, g0, g1 = e[:2, :2], e[:2, 2], e[:2, 3]
+        # Noise over one step: Q = D int_0^dt e^{As} b b^T e^{A^T s} ds (Van Loan).
+        d = s.noise_strength
+        c = np.zeros((4, 4))
+        c[:2, :2] = -a * dt
+        c[:2, 2:] = d * np.outer(bvec, bvec) * dt
+        c[2:, 2:] = a.T * dt
+        ec = linalg.expm(c)
+        q = ec[2:, 2:].T @ ec[:2, 2:]
+        q = 0.5 * (q + q.T)
+        l00 = math.sqrt(max(q[0, 0], 0.0))
+        l10 = q[1, 0] / l00 if l00 > 0 else 0.0
+        l11 = math.sqrt(max(q[1, 1] - l10 * l10, 0.0))
+        values = {
+            "phi00": phi[0, 0],
+            "phi01": phi[0, 1],
+            "phi10": phi[1, 0],
+            "phi11": phi[1, 1],
+            "g0x": g0[0],
+            "g0y": g0[1],
+            "g1x": g1[0],
+            "g1y": g1[1],
+            "l00": l00,
+            "l10": l10,
+            "l11": l11,
+            "kappa": s.feedback_strength,
+            "beta": s.gain,
+            "frac": self.frac,
+        }
+        coef = np.array([values[k] for k in COEF_NAMES], dtype=np.float64)
+        # Stationary x variance of the noisy band-pass alone: A P + P A^T + D b b^T = 0.
+        p = linalg.solve_continuous_lyapunov(a, -d * np.outer(bvec, bvec)) if d > 0 else np.zeros((2, 2))
+        return coef, math.sqrt(max(p[0, 0], 0.0))
+
+    def _rest(self, n_res: int) -> _Reservoirs:
+        """B reservoirs at the u = 0 fixed point: x = 0 over the delay, y = beta cos^2(phi0)."""
+        size = self.di + 3
+        return _Reservoirs(np.zeros((size, n_res)), size - 1, np.full(n_res, self.y_rest))
+
+    def _advance(self, res: _Reservoirs, u: np.ndarray) -> np.ndarray:
+        """Run ``res`` through inputs u of shape (N, B); node states (N, B)."""
+        phase = (math.pi / 4) * u + self.settings.phase_offset_rad
+        n_res = u.shape[1]
+        if self._noisy:
+            noise = self.rng.standard_normal((self.steps_per_input, 2, n_res))
+        else:
+            noise = np.empty((0, 2, n_res))
+        out = np.empty((self.n_nodes, n_res))
+        kernel = advance1 if n_res == 1 else advance
+        res.pos = kernel(
+            res.hist, res.pos, res.y, phase, self.spn, self.di, self._coef, noise, self.mean, out
+        )
+        return out
+
+    def _check(self, u: np.ndarray, ndim: int) -> np.ndarray:
+        u = np.asarray(u, dtype=np.float64)
+        if u.ndim != ndim or u.shape[-1] != self.n_nodes:
+            want = "(N,)" if ndim == 1 else "(B, N)"
+            raise InputError(f"dde: input must have shape {want} with N = {self.n_nodes}, got {u.shape}")
+        return u
+
+    # -- ReservoirBackend ----------------------------------------------------
+    def reset(self) -> None:
+        """Episode start: restart from rest if ``reset_mode`` is ``rest``, else keep running."""
+        if self.settings.reset_mode == "rest":
+            self._single = self._rest(1)
+            if self._batch is not None:
+                self._batch = self._rest(self._batch.y.shape[0])
+
+    def respond(self, u: np.ndarray) -> np.ndarray:
+        """Run one input period T_m with node i's u_i held for theta (Eq. 2); x per node (Eq. 5)."""
+        u = self._check(u, 1)
+        return self._advance(self._single, u[:, None])[:, 0]
+
+    def respond_batch(self, U: np.ndarray) -> np.ndarray:
+        """Advance B independent reservoirs by one input each, in lockstep: (B, N) -> (B, N)."""
+        U = self._check(U, 2)
+        n_res = U.shape[0]
+        if self._batch is None or self._batch.y.shape[0] != n_res:
+            self._batch = self._rest(n_res)
+        return self._advance(self._batch, np.ascontiguousarray(U.T)).T.copy()
+
+    def describe(self) -> dict[str, Any]:
+        """Identity, settings and the physics derived from them."""
+        d = super().describe()
+        s = self.settings
+        d["physics"] = {
+            "equations": "Kanno & Uchida 2022, Eq. (5)-(6)",
+            "tau_l_ns": self.tau_l_ns,
+            "tau_h_ns": self.tau_h_ns,
+            "delay_ns": s.delay_ns,
+            "input_period_ns": self.n_nodes * self.theta_ns,
+            "delay_mismatch_ns": self.n_nodes * self.theta_ns - s.delay_ns,
+            "kappa": s.feedback_strength,
+            "beta": s.gain,
+            "loop_gain_beta_kappa": s.gain * s.feedback_strength,
+            "phi0_rad": s.phase_offset_rad,
+            "noise_strength_ns": s.noise_strength,
+            "noise_x_std": self._noise_x_std,
+            "step_ns": self.dt_ns,
+            "steps_per_input": self.steps_per_input,
+            "delay_steps": self.di + self.frac,
+            "integrator": "exact band-pass step, first-order hold of the delayed forcing",
+            "node_sampling": s.node_sampling,
+            "reset_mode": s.reset_mode,
+        }
+        return d
+
+    def get_state(self) -> dict[str, Any]:
+        """RNG, x's history over the delay, and y, for the single and the batch reservoirs."""
+        state = super().get_state()
+        for key, res in (("single", self._single), ("batch", self._batch)):
+            state[key] = None if res is None else {"x_history": res.history(), "y": res.y.copy()}
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_state` returned (same settings)."""
+        super().set_state(state)
+        for key in ("single", "batch"):
+            item = state.get(key)
+            if item is None:
+                if key == "batch":
+                    self._batch = None
+                continue
+            x = np.asarray(item["x_history"], dtype=np.float64)
+            y = np.asarray(item["y"], dtype=np.float64)
+            if x.ndim != 2 or x.shape[0] != self.di + 2 or x.shape[1] != y.shape[0]:
+                raise InputError(
+                    f"dde: saved history has shape {x.shape}, expected ({self.di + 2}, B);"
+                    " was it saved with other settings?"
+                )
+            hist = np.zeros((self.di + 3, x.shape[1]))
+            hist[: self.di + 2] = x
+            res = _Reservoirs(hist, self.di + 1, y.copy())
+            if key == "single":
+                self._single = res
+            else:
+                self._batch = res
