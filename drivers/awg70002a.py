@@ -136,7 +136,7 @@ class AWG70002A(ScpiInstrument):
         return self.ch1 if number == 1 else self.ch2
 
     def check_amplitude(self, vpp: float) -> None:
-        """Raise :class:`SafetyError` if ``vpp`` exceeds the safety limit or the instrument's range."""
+        """Raise :class:`SafetyError` if ``vpp`` is above the safety limit or outside the range."""
         if not isinstance(vpp, (int, float)) or not (AMPLITUDE_VPP[0] <= vpp <= self.max_vpp):
             raise SafetyError(
                 f"AWG amplitude {vpp!r} Vpp refused: allowed {AMPLITUDE_VPP[0]} to "
@@ -154,7 +154,9 @@ class AWG70002A(ScpiInstrument):
 
     # WAVEFORM LIST #
     waveform_count = measurement(
-        "WLISt:SIZE?", "Get the number of waveforms in the waveform list (int, -, 0 or more).", kind=int
+        "WLISt:SIZE?",
+        "Get the number of waveforms in the waveform list (int, -, 0 or more).",
+        kind=int,
     )
     min_waveform_length = measurement(
         "WLISt:WAVeform:LMINimum?",
@@ -225,7 +227,7 @@ class AWG70002A(ScpiInstrument):
         if x.ndim != 1 or x.size == 0:
             raise ValueError(f"samples: expected a non-empty 1-d array, got shape {x.shape}")
         lo, hi = float(x.min()), float(x.max())
-        if not (-1.0 <= lo and hi <= 1.0):  # also catches NaN
+        if not (lo >= -1.0 and hi <= 1.0):  # also catches NaN
             raise ValueError(f"samples: values {lo:g} to {hi:g} are outside -1 to 1 (or NaN)")
         n = x.size
         self.write_binary(f'WLISt:WAVeform:DATA "{name}",{int(start)},{n},', x, "f")
@@ -245,7 +247,7 @@ class AWG70002A(ScpiInstrument):
         self.check_errors(context=f"uploading {m.size} marker bytes to {name!r}")
 
     def run(self) -> None:
-        """Start the sequencer (``AWGControl:RUN``); in triggered mode it then waits for a trigger."""
+        """Start the sequencer (``AWGControl:RUN``); in triggered mode it waits for a trigger."""
         self.write("AWGControl:RUN")
 
     def stop(self) -> None:

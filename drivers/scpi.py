@@ -29,6 +29,7 @@ context manager calls both.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import re
@@ -321,7 +322,7 @@ _managers: dict[str, pyvisa.ResourceManager] = {}
 
 
 def resource_manager(visa_library: str = "@py") -> pyvisa.ResourceManager:
-    """The shared ``pyvisa.ResourceManager`` for ``visa_library`` (``"@py"``, ``"@ivi"``, a path)."""
+    """The shared ResourceManager of ``visa_library`` (``"@py"``, ``"@ivi"``, a path)."""
     rm = _managers.get(visa_library)
     if rm is None:
         try:
@@ -418,7 +419,9 @@ class ScpiInstrument:
         rm = resource_manager(self.visa_library)
         try:
             res = rm.open_resource(
-                self.resource, open_timeout=int(self.timeout_s * 1000), timeout=int(self.timeout_s * 1000)
+                self.resource,
+                open_timeout=int(self.timeout_s * 1000),
+                timeout=int(self.timeout_s * 1000),
             )
         except _TRANSPORT_ERRORS as exc:
             raise ConnectionLost(f"{self.name}: cannot open {self.resource}: {exc}") from exc
@@ -485,7 +488,10 @@ class ScpiInstrument:
         return self._res
 
     def _transport_error(self, exc: BaseException, what: str) -> InstrumentError:
-        if isinstance(exc, pyvisa.errors.VisaIOError) and exc.error_code == vc.StatusCode.error_timeout:
+        if (
+            isinstance(exc, pyvisa.errors.VisaIOError)
+            and exc.error_code == vc.StatusCode.error_timeout
+        ):
             return InstrumentTimeout(
                 f"{self.name}: no reply within {self._res.timeout / 1000 if self._res else '?'} s "
                 f"to {what}"
@@ -553,10 +559,8 @@ class ScpiInstrument:
             return self.ask(command)
         finally:
             if self._res is not None:
-                try:
+                with contextlib.suppress(*_TRANSPORT_ERRORS):
                     res.timeout = old
-                except _TRANSPORT_ERRORS:
-                    pass
 
     def wait_opc(self, timeout_s: float) -> None:
         """Block until ``*OPC?`` answers 1, or raise :class:`InstrumentTimeout` at the deadline."""
@@ -571,7 +575,9 @@ class ScpiInstrument:
             raise InstrumentError(f"{self.name}: *OPC? answered {reply!r}, expected 1")
         if time.monotonic() > deadline + 0.05:
             # The VISA library overran its own timeout; the caller's deadline still holds.
-            raise InstrumentTimeout(f"{self.name}: *OPC? answered after its {timeout_s:g} s deadline")
+            raise InstrumentTimeout(
+                f"{self.name}: *OPC? answered after its {timeout_s:g} s deadline"
+            )
 
     def poll(
         self,
@@ -580,7 +586,7 @@ class ScpiInstrument:
         timeout_s: float,
         interval_s: float = 0.0,
     ) -> str:
-        """Query ``command`` until ``done(reply)``; raise :class:`InstrumentTimeout` at the deadline.
+        """Query ``command`` until ``done(reply)``; raise :class:`InstrumentTimeout` at deadline.
 
         Returns the reply that satisfied ``done``.
         """

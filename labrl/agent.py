@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from labrl.replay import ReplayMemory
-from labrl.update_kernel import mean_update, sequential_update
+from labrl.update_kernel import all_finite, mean_update, sequential_update
 
 
 def epsilon_at(episode: int, epsilon_min: float, decay: float) -> float:
@@ -76,5 +76,7 @@ class LinearQAgent:
             self.gamma,
         )
         if self.update_rule == "sequential":
-            return sequential_update(*args)
-        return mean_update(*args, self._scratch)
+            sequential_update(*args)
+        else:
+            mean_update(*args, self._scratch)
+        return all_finite(self.weights)

@@ -114,8 +114,14 @@ class InputEncoder:
     def encode(self, obs: np.ndarray) -> np.ndarray:
         """u = (mu s, b) M for one observation (N_s,) -> (N,) float64."""
         out = np.empty(self._offset.shape[0])
-        _encode_kernel(np.asarray(obs, dtype=np.float64).ravel(), self._gain, self._shift,
-                       self._weights, self._offset, out)  # fmt: skip
+        _encode_kernel(
+            np.asarray(obs, dtype=np.float64).ravel(),
+            self._gain,
+            self._shift,
+            self._weights,
+            self._offset,
+            out,
+        )
         return out
 
     def encode_batch(self, obs: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ EpisodeCallback = Callable[[dict[str, Any]], None]
 
 # -- the task -----------------------------------------------------------------
 def make_env(recipe: Recipe) -> gym.Env:
-    """``gymnasium.make(env.id, **env.kwargs)``, checked for Box observations and Discrete actions."""
+    """``gymnasium.make(env.id, **env.kwargs)``, checked: Box observations, Discrete actions."""
     env_id = recipe.env.id
     try:
         with warnings.catch_warnings():
@@ -205,18 +205,32 @@ def train(
             epsilon = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
             t0 = time.perf_counter()
             steps, reward_sum = play_episode(
-                env, encoder, backend, agent, epsilon, seeds.env_reset_seed(episode),
-                memory, ag.batch, learn_start,
-            )  # fmt: skip
+                env,
+                encoder,
+                backend,
+                agent,
+                epsilon,
+                seeds.env_reset_seed(episode),
+                memory,
+                ag.batch,
+                learn_start,
+            )
             total_steps += steps
             row = dict(
                 zip(
                     EPISODE_COLUMNS,
-                    [episode + 1, score(steps, reward_sum), steps, round(epsilon, 6),
-                     reward_sum, round(time.perf_counter() - t0, 6), total_steps],
+                    [
+                        episode + 1,
+                        score(steps, reward_sum),
+                        steps,
+                        round(epsilon, 6),
+                        reward_sum,
+                        round(time.perf_counter() - t0, 6),
+                        total_steps,
+                    ],
                     strict=True,
                 )
-            )  # fmt: skip
+            )
             row.update(backend.episode_stats())
             # Record, then checkpoint, then state: rows past the saved state are
             # dropped on resume and re-played, bit for bit on a simulated backend.
@@ -277,11 +291,18 @@ def evaluate(
             row = dict(
                 zip(
                     EPISODE_COLUMNS,
-                    [episode + 1, score(steps, reward_sum), steps, eps, reward_sum,
-                     round(time.perf_counter() - t0, 6), total_steps],
+                    [
+                        episode + 1,
+                        score(steps, reward_sum),
+                        steps,
+                        eps,
+                        reward_sum,
+                        round(time.perf_counter() - t0, 6),
+                        total_steps,
+                    ],
                     strict=True,
                 )
-            )  # fmt: skip
+            )
             row.update(backend.episode_stats())
             run_dir.append_episode(row)
             if on_episode is not None:
@@ -292,7 +313,7 @@ def evaluate(
 
 
 def reward_threshold(env_id: str) -> float | None:
-    """gymnasium's ``reward_threshold`` of the task's spec (CartPole-v0 195, MountainCar-v0 -110)."""
+    """gymnasium's reward_threshold of the task (CartPole-v0 195, MountainCar-v0 -110)."""
     try:
         return gym.spec(env_id).reward_threshold
     except gym.error.Error:

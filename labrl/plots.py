@@ -59,10 +59,21 @@ def plot_rewards(
         c = colours[i % len(colours)]
         ep = np.arange(1, returns.size + 1)
         single = len(curves) == 1
-        ax.plot(ep, returns, color="black" if single else c, lw=0.7, alpha=0.5 if single else 0.3,
-                label="reward per episode" if single else None)  # fmt: skip
-        ax.plot(ep, trailing_mean(returns, window), color="red" if single else c, lw=2.0,
-                label=f"{window}-episode average" if single else label)  # fmt: skip
+        ax.plot(
+            ep,
+            returns,
+            color="black" if single else c,
+            lw=0.7,
+            alpha=0.5 if single else 0.3,
+            label="reward per episode" if single else None,
+        )
+        ax.plot(
+            ep,
+            trailing_mean(returns, window),
+            color="red" if single else c,
+            lw=2.0,
+            label=f"{window}-episode average" if single else label,
+        )
     if threshold is not None:
         ax.axhline(threshold, color="tab:blue", ls="--", lw=1.0, label=f"solved ({threshold:g})")
     ax.set_xlabel("episode")

@@ -12,6 +12,7 @@ Each backend validates its own section (``backend.dde``, ``backend.awg_osc``
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from pathlib import Path
@@ -107,7 +108,7 @@ class AgentSection(Section):
     )
     update: Literal["sequential", "mean"] = Field(
         "sequential",
-        description="sequential: Eq. (4) per sample, weights as they stand; mean: one averaged step",
+        description="sequential: Eq. (4) per sample, as the weights stand; mean: one averaged",
     )
     epsilon_min: float = Field(0.01, ge=0, le=1, description="eps0 of the epsilon schedule")
     epsilon_decay: float = Field(
@@ -186,10 +187,8 @@ class Recipe(Section):
         """The fully resolved recipe, with the active backend's settings filled in."""
         data = self.model_dump(mode="json")
         key = settings_key(self.backend.kind)
-        try:
+        with contextlib.suppress(BackendUnavailable):
             data["backend"][key] = self.backend_settings().model_dump(mode="json")
-        except BackendUnavailable:
-            pass
         return data
 
     def to_yaml(self) -> str:

@@ -17,6 +17,7 @@ so a kill at any moment leaves either the old or the new version.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -76,10 +77,8 @@ def versions() -> dict[str, str]:
     """Versions of Python and the packages that shape a run's numbers."""
     out = {"python": platform.python_version(), "platform": platform.platform()}
     for pkg in ("labrl", "numpy", "scipy", "numba", "gymnasium", "pyvisa", "pyvisa-py"):
-        try:
+        with contextlib.suppress(metadata.PackageNotFoundError):
             out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            pass
     return out
 
 
@@ -93,7 +92,7 @@ def moving_average(returns: np.ndarray, window: int = 100) -> np.ndarray:
 
 
 def solved_at(returns: np.ndarray, threshold: float | None, window: int = 100) -> int | None:
-    """Episode (1-based) at which the ``window``-episode moving average first reaches ``threshold``."""
+    """Episode (1-based) at which the moving average first reaches ``threshold``, else None."""
     if threshold is None:
         return None
     ma = moving_average(returns, window)

@@ -18,6 +18,20 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, nogil=True)
+def all_finite(weights: np.ndarray) -> bool:
+    """True if no weight is NaN or inf.
+
+    Called from Python, never from inside a fastmath kernel: there LLVM may
+    assume finite results and fold the check away.
+    """
+    for b in range(weights.shape[0]):
+        for i in range(weights.shape[1]):
+            if not np.isfinite(weights[b, i]):
+                return False
+    return True
+
+
 @njit(cache=True, fastmath=True, nogil=True)
 def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
     acc = np.float32(0.0)
@@ -40,7 +54,7 @@ def sequential_update(
 ) -> bool:
     """Eq. (4) for transitions ``index[0], index[1], ...`` in order; in place.
 
-    Returns False if a weight became non-finite (divergence).
+    Returns True; check the weights with :func:`all_finite` afterwards.
     """
     n_actions = weights.shape[0]
     n = weights.shape[1]
@@ -63,12 +77,7 @@ def sequential_update(
         step = alpha32 * (target - _dot(wa, vk))
         for i in range(n):
             wa[i] += step * vk[i]
-    ok = True
-    for b in range(n_actions):
-        for i in range(n):
-            if not np.isfinite(weights[b, i]):
-                ok = False
-    return ok
+    return True
 
 
 @njit(cache=True, fastmath=True, nogil=True)
@@ -109,13 +118,10 @@ def mean_update(
         for i in range(n):
             scratch[a, i] += err * vk[i]
     scale = np.float32(alpha / index.shape[0])
-    ok = True
     for b in range(n_actions):
         for i in range(n):
             weights[b, i] += scale * scratch[b, i]
-            if not np.isfinite(weights[b, i]):
-                ok = False
-    return ok
+    return True
 
 
 def reference_sequential_update(

@@ -57,7 +57,7 @@ from scipy import linalg
 
 from labrl.backend import ReservoirBackend
 from labrl.errors import InputError, RecipeError
-from sim_backend.dde_kernels import COEF_NAMES, advance, advance1
+from sim_backend.dde_kernels import COEF_NAMES, advance
 
 
 class DdeSettings(BaseModel):
@@ -253,8 +253,7 @@ class DdeBackend(ReservoirBackend):
         else:
             noise = np.empty((0, 2, n_res))
         out = np.empty((self.n_nodes, n_res))
-        kernel = advance1 if n_res == 1 else advance
-        res.pos = kernel(
+        res.pos = advance(
             res.hist, res.pos, res.y, phase, self.spn, self.di, self._coef, noise, self.mean, out
         )
         return out

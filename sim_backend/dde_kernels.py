@@ -28,15 +28,29 @@ import math
 import numpy as np
 from numba import njit
 
-# cos(r) for |r| <= pi/2 by its Taylor series to r^22: the next term is below
-# 2e-17, so cos^2 is as accurate as libm's; the polynomial has no calls and no
-# branches, so the loop over reservoirs vectorises (no SVML here).
-_COS_COEFFS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(12))
-(_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11) = _COS_COEFFS
+# cos(r) for |r| <= pi/2 as a polynomial in r^2 of degree 8 (least squares on
+# Chebyshev nodes, constant term fixed at 1): max error 9e-16 against libm, so
+# cos^2 is as accurate as np.cos(r)**2. No calls and no branches, so the
+# loops vectorise (numba has no SVML here).
+_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8 = (
+    1.0,
+    -0.5000000000000007,
+    0.04166666666667264,
+    -0.0013888888889208497,
+    2.4801587362860144e-05,
+    -2.755732445971328e-07,
+    2.087696033177871e-09,
+    -1.1472896969520652e-11,
+    4.710075779937336e-14,
+)
 _INV_PI = 1.0 / math.pi
 # pi split in two so that a - k pi is exact for the small k met here (Cody-Waite).
 _PI_A = 3.141592653589793116
 _PI_B = 1.2246467991473532e-16
+
+# Fused multiply-add only: no reassociation, so the range reduction and the
+# order of the step's sums stay as written (and B = 1 and B > 1 agree bit for bit).
+_FASTMATH = {"contract", "nnan", "ninf", "nsz"}
 
 #: Layout of the ``coef`` vector passed to :func:`advance`.
 COEF_NAMES = (
@@ -60,16 +74,15 @@ COEF_NAMES = (
 @njit(cache=True, inline="always")
 def cos2(a: float) -> float:
     """cos^2(a), the MZM transmission of Eq. (5), for any real a (period pi)."""
-    k = math.floor(a * _INV_PI + 0.5)
+    k = np.floor(a * _INV_PI + 0.5)
     r = (a - k * _PI_A) - k * _PI_B
     # Estrin's scheme: a shallow dependency tree (the steps' cos^2 overlap in the CPU).
     r2 = r * r
     r4 = r2 * r2
     r8 = r4 * r4
     lo = (_C0 + _C1 * r2) + r4 * (_C2 + _C3 * r2)
-    mid = (_C4 + _C5 * r2) + r4 * (_C6 + _C7 * r2)
-    hi = (_C8 + _C9 * r2) + r4 * (_C10 + _C11 * r2)
-    c = lo + r8 * (mid + r8 * hi)
+    hi = (_C4 + _C5 * r2) + r4 * (_C6 + _C7 * r2)
+    c = lo + r8 * (hi + r8 * _C8)
     return c * c
 
 
@@ -82,7 +95,7 @@ def cos2_array(a: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FASTMATH)
 def advance(
     hist: np.ndarray,
     pos: int,
@@ -96,6 +109,11 @@ def advance(
     out: np.ndarray,
 ) -> int:
     """Advance B reservoirs by one input; write node states to ``out``.
+
+    The input's steps are taken in chunks of at most ``di`` steps: over such a
+    chunk every delayed x is already in the history, so the forcing of the
+    whole chunk is computed first (pass 1, vectorised), then the band-pass
+    recurrence runs over it (pass 2).
 
     Args:
         hist: ring buffer of x, shape ``(H, B)`` with ``H >= di + 3``;
@@ -115,131 +133,188 @@ def advance(
     Returns:
         The ring index of x after the input.
     """
-    p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
-    g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]
-    l00, l10, l11 = coef[8], coef[9], coef[10]
     kappa, beta, frac = coef[11], coef[12], coef[13]
     w_near = 1.0 - frac
     n_nodes, n_res = phase.shape
+    n_steps = n_nodes * spn
     size = hist.shape[0]
-    noisy = noise.shape[0] > 0
-    inv_spn = 1.0 / spn
+    # Chunks of at most di steps (the delayed x is known), and short enough
+    # that the chunk's buffers stay in cache for large B.
+    chunk = min(di, n_steps, max(16, 4096 // n_res))
+    xd_buf = np.empty((chunk + 2, n_res))  # x one delay (+1 step) back, oldest first
+    f_end = np.empty((chunk, n_res))  # forcing at each step's end
+    # Per-reservoir state in one array (x, y, F at the step's start, node sum),
+    # so that pass 2's loop over reservoirs needs few alias checks to vectorise.
+    st = np.empty((4, n_res))
+    for b in range(n_res):
+        st[0, b] = hist[pos, b]
+        st[1, b] = y[b]
 
-    f_start = np.empty(n_res)
-    acc = np.empty(n_res)
-    # Ring indices of x now, of x(now - tau) (near and far neighbour), and of
-    # x(now + dt - tau), advanced by one per step.
-    i_now = pos
-    i_near = (pos - di) % size
-    i_far = (pos - di - 1) % size
-    step = 0
-    for node in range(n_nodes):
-        for b in range(n_res):
-            xd = w_near * hist[i_near, b] + frac * hist[i_far, b]
-            f_start[b] = beta * cos2(kappa * xd + phase[node, b])
-            acc[b] = 0.5 * hist[i_now, b]
-        for _ in range(spn):
-            i_next = i_now + 1
-            if i_next == size:
-                i_next = 0
-            i_near_next = i_near + 1
-            if i_near_next == size:
-                i_near_next = 0
-            for b in range(n_res):
-                # Delayed x at the step's end: i_near_next <= i_now as di >= 1.
-                xd = w_near * hist[i_near_next, b] + frac * hist[i_near, b]
-                f1 = beta * cos2(kappa * xd + phase[node, b])
-                f0 = f_start[b]
-                x = hist[i_now, b]
-                yy = y[b]
-                df = f1 - f0
-                # Terms that do not depend on x or y first: short dependency chain.
-                xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df))
-                yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
-                if noisy:
-                    e0 = noise[step, 0, b]
-                    xn += l00 * e0
-                    yn += l10 * e0 + l11 * noise[step, 1, b]
-                hist[i_next, b] = xn
-                y[b] = yn
-                f_start[b] = f1
-                acc[b] += xn
-            i_far = i_near
-            i_near = i_near_next
-            i_now = i_next
-            step += 1
-        if mean:
-            for b in range(n_res):
-                out[node, b] = (acc[b] - 0.5 * hist[i_now, b]) * inv_spn
+    done = 0
+    node = 0  # node of the next step
+    j = 0  # step within that node
+    while done < n_steps:
+        c = min(chunk, n_steps - done)
+        # Delayed x for this chunk: ring indices pos - di - 1 ... pos - di + c.
+        start = (pos - di - 1) % size
+        first = min(c + 2, size - start)
+        xd_buf[:first] = hist[start : start + first]
+        if first < c + 2:
+            xd_buf[first : c + 2] = hist[: c + 2 - first]
+        # Pass 1: F at each step's end, vectorised over the steps (B = 1)
+        # or over the reservoirs (B > 1).
+        if n_res == 1:
+            _forcing1(xd_buf[:, 0], f_end[:, 0], phase[:, 0], c, node, j, spn, w_near, frac,
+                      kappa, beta)  # fmt: skip
         else:
-            for b in range(n_res):
-                out[node, b] = hist[i_now, b]
-    return i_now
+            _forcing(xd_buf, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta)
+        # Pass 2: the exact band-pass step.
+        if n_res == 1:
+            pos, node, j = _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn,
+                                   coef, noise, mean, out)  # fmt: skip
+        else:
+            pos, node, j = _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn,
+                                  coef, noise, mean, out)  # fmt: skip
+        done += c
+    for b in range(n_res):
+        y[b] = st[1, b]
+    return pos
 
 
-@njit(cache=True)
-def advance1(
-    hist: np.ndarray,
-    pos: int,
-    y: np.ndarray,
-    phase: np.ndarray,
-    spn: int,
-    di: int,
-    coef: np.ndarray,
-    noise: np.ndarray,
-    mean: bool,
-    out: np.ndarray,
-) -> int:
-    """:func:`advance` for B = 1, with the state in registers (same arithmetic, same bits).
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _forcing1(xd, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta):  # fmt: skip
+    """Pass 1 for B = 1: F at each step's end, vectorised over a node's steps."""
+    k = 0
+    while k < c:
+        ph = phase[node]
+        seg = min(spn - j, c - k)
+        for m in range(k, k + seg):
+            f_end[m] = beta * cos2(kappa * (w_near * xd[m + 2] + frac * xd[m + 1]) + ph)
+        k += seg
+        j += seg
+        if j == spn:
+            j = 0
+            node += 1
 
-    Arrays have the shapes of :func:`advance` with B = 1.
-    """
+
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _forcing(xd, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta):  # fmt: skip
+    """Pass 1 for B > 1: F at each step's end, vectorised over the reservoirs."""
+    n_res = phase.shape[1]
+    for k in range(c):
+        for b in range(n_res):
+            f_end[k, b] = beta * cos2(
+                kappa * (w_near * xd[k + 2, b] + frac * xd[k + 1, b]) + phase[node, b]
+            )
+        j += 1
+        if j == spn:
+            j = 0
+            node += 1
+
+
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out):  # fmt: skip
+    """Pass 2 over one chunk of ``c`` steps, B reservoirs (vectorised over them)."""
     p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
     g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]
     l00, l10, l11 = coef[8], coef[9], coef[10]
     kappa, beta, frac = coef[11], coef[12], coef[13]
     w_near = 1.0 - frac
-    n_nodes = phase.shape[0]
+    n_res = st.shape[1]
     size = hist.shape[0]
     noisy = noise.shape[0] > 0
     inv_spn = 1.0 / spn
+    for k in range(c):
+        if j == 0:  # a node starts: F at its start uses the new phase
+            for b in range(n_res):
+                xd = w_near * xd_buf[k + 1, b] + frac * xd_buf[k, b]
+                st[2, b] = beta * cos2(kappa * xd + phase[node, b])
+                st[3, b] = 0.5 * st[0, b]
+        pos_next = pos + 1
+        if pos_next == size:
+            pos_next = 0
+        if noisy:
+            step = done + k
+            for b in range(n_res):
+                f0 = st[2, b]
+                df = f_end[k, b] - f0
+                x = st[0, b]
+                yy = st[1, b]
+                # Terms that do not depend on x or y first: short dependency chain.
+                xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df)) + l00 * noise[step, 0, b]
+                yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
+                yn += l10 * noise[step, 0, b] + l11 * noise[step, 1, b]
+                hist[pos_next, b] = xn
+                st[0, b] = xn
+                st[1, b] = yn
+                st[2, b] = f_end[k, b]
+                st[3, b] += xn
+        else:
+            for b in range(n_res):
+                f0 = st[2, b]
+                df = f_end[k, b] - f0
+                x = st[0, b]
+                yy = st[1, b]
+                xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df))
+                yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
+                hist[pos_next, b] = xn
+                st[0, b] = xn
+                st[1, b] = yn
+                st[2, b] = f_end[k, b]
+                st[3, b] += xn
+        pos = pos_next
+        j += 1
+        if j == spn:  # the node ends: its state
+            if mean:
+                for b in range(n_res):
+                    out[node, b] = (st[3, b] - 0.5 * st[0, b]) * inv_spn
+            else:
+                for b in range(n_res):
+                    out[node, b] = st[0, b]
+            j = 0
+            node += 1
+    return pos, node, j
 
-    i_now = pos
-    i_near = (pos - di) % size
-    i_far = (pos - di - 1) % size
-    x = hist[i_now, 0]
-    yy = y[0]
-    step = 0
-    for node in range(n_nodes):
-        ph = phase[node, 0]
-        xd = w_near * hist[i_near, 0] + frac * hist[i_far, 0]
-        f0 = beta * cos2(kappa * xd + ph)
-        acc = 0.5 * x
-        for _ in range(spn):
-            i_next = i_now + 1
-            if i_next == size:
-                i_next = 0
-            i_near_next = i_near + 1
-            if i_near_next == size:
-                i_near_next = 0
-            xd = w_near * hist[i_near_next, 0] + frac * hist[i_near, 0]
-            f1 = beta * cos2(kappa * xd + ph)
-            df = f1 - f0
+
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out):  # fmt: skip
+    """:func:`_recur` for B = 1, with the state in registers (same arithmetic, same bits)."""
+    p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
+    g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]
+    l00, l10, l11 = coef[8], coef[9], coef[10]
+    kappa, beta, frac = coef[11], coef[12], coef[13]
+    w_near = 1.0 - frac
+    size = hist.shape[0]
+    noisy = noise.shape[0] > 0
+    inv_spn = 1.0 / spn
+    x, yy, f0, a = st[0, 0], st[1, 0], st[2, 0], st[3, 0]
+    for k in range(c):
+        if j == 0:
+            xd = w_near * xd_buf[k + 1, 0] + frac * xd_buf[k, 0]
+            f0 = beta * cos2(kappa * xd + phase[node, 0])
+            a = 0.5 * x
+        pos_next = pos + 1
+        if pos_next == size:
+            pos_next = 0
+        df = f_end[k, 0] - f0
+        if noisy:
+            step = done + k
+            xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df)) + l00 * noise[step, 0, 0]
+            yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
+            yn += l10 * noise[step, 0, 0] + l11 * noise[step, 1, 0]
+        else:
             xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df))
             yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
-            if noisy:
-                e0 = noise[step, 0, 0]
-                xn += l00 * e0
-                yn += l10 * e0 + l11 * noise[step, 1, 0]
-            x = xn
-            yy = yn
-            hist[i_next, 0] = x
-            f0 = f1
-            acc += x
-            i_far = i_near
-            i_near = i_near_next
-            i_now = i_next
-            step += 1
-        out[node, 0] = (acc - 0.5 * x) * inv_spn if mean else x
-    y[0] = yy
-    return i_now
+        x = xn
+        yy = yn
+        hist[pos_next, 0] = x
+        f0 = f_end[k, 0]
+        a += x
+        pos = pos_next
+        j += 1
+        if j == spn:
+            out[node, 0] = (a - 0.5 * x) * inv_spn if mean else x
+            j = 0
+            node += 1
+    st[0, 0], st[1, 0], st[2, 0], st[3, 0] = x, yy, f0, a
+    return pos, node, j

@@ -123,9 +123,17 @@ class SimBackend(ReservoirBackend):
             self.rng.standard_normal(dtype=np.float32, out=noise)
             noise *= np.float32(s.noise_std)
         _elm_kernel(
-            U, noise, out, s.phase_offset_rad, self._leak, self._pole,
-            s.detector_offset, self._levels, s.adc_low, s.adc_high,
-        )  # fmt: skip
+            U,
+            noise,
+            out,
+            s.phase_offset_rad,
+            self._leak,
+            self._pole,
+            s.detector_offset,
+            self._levels,
+            s.adc_low,
+            s.adc_high,
+        )
         return out
 
     def respond(self, u: np.ndarray) -> np.ndarray:

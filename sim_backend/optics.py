@@ -30,7 +30,9 @@ def model_phase(u: np.ndarray, phase_offset_rad: float = QUADRATURE_RAD) -> np.n
     return (math.pi / 4) * np.asarray(u) + phase_offset_rad
 
 
-def drive_phase(volts: np.ndarray, v_pi: float, bias_phase_rad: float = QUADRATURE_RAD) -> np.ndarray:
+def drive_phase(
+    volts: np.ndarray, v_pi: float, bias_phase_rad: float = QUADRATURE_RAD
+) -> np.ndarray:
     """MZM phase for a drive voltage: ``pi V / (2 V_pi) + bias`` (V_pi: half-wave voltage, V)."""
     return (math.pi / (2 * v_pi)) * np.asarray(volts) + bias_phase_rad
 
@@ -62,7 +64,9 @@ def first_order_lowpass(
     return y
 
 
-def node_mean_lowpass(levels: np.ndarray, node_interval_s: float, bandwidth_hz: float) -> np.ndarray:
+def node_mean_lowpass(
+    levels: np.ndarray, node_interval_s: float, bandwidth_hz: float
+) -> np.ndarray:
     """Mean over each node interval of a first-order low-pass driven by node-wise constant levels.
 
     The detector's finite bandwidth lets each node leak into the next. For a
@@ -124,13 +128,64 @@ class OpticalChain:
         """Detector output at full transmission, V."""
         return self.peak_power_w * self.detector_gain_v_per_w
 
+    def detector_levels(self, awg_volts: np.ndarray) -> np.ndarray:
+        """Detector output volts for steady AWG output volts (amplifier, MZM; no bandwidth)."""
+        phase = drive_phase(
+            self.amplifier_gain * np.asarray(awg_volts), self.v_pi, self.bias_phase_rad
+        )
+        return self.peak_volts * mzm_transmission(phase)
+
     def detect(
         self, awg_volts: np.ndarray, sample_rate_hz: float, rng: np.random.Generator | None = None
     ) -> np.ndarray:
         """Detector output volts for AWG output volts sampled at ``sample_rate_hz``."""
-        phase = drive_phase(self.amplifier_gain * np.asarray(awg_volts), self.v_pi, self.bias_phase_rad)
+        phase = drive_phase(
+            self.amplifier_gain * np.asarray(awg_volts), self.v_pi, self.bias_phase_rad
+        )
         volts = self.peak_volts * mzm_transmission(phase)
         volts = first_order_lowpass(volts, 1.0 / sample_rate_hz, self.detector_bandwidth_hz)
         if rng is not None and self.noise_v > 0:
             volts = volts + rng.normal(0.0, self.noise_v, size=volts.shape)
         return volts
+
+
+def zoh_lowpass_at(
+    levels: np.ndarray,
+    step_s: float,
+    bandwidth_hz: float,
+    times_s: np.ndarray,
+    idle: float,
+    periodic: bool = False,
+) -> np.ndarray:
+    """First-order low-pass of a zero-order-hold signal, evaluated exactly at arbitrary times.
+
+    ``levels[k]`` is held over ``[k step, (k+1) step)``; before the first and
+    after the last sample the input rests at ``idle`` (the filter starts in
+    steady state at ``idle``). With ``periodic`` the levels repeat forever and
+    the filter is in its periodic steady state. Within a step the response is
+    ``p_k + (s_k - p_k) exp(-(t - k step) / tau)``, ``s_k`` the state at the
+    step's start and ``tau = 1 / (2 pi f_c)``: exact, so the result can be
+    sampled at any rate (e.g. 25 GS/s AWG samples seen by a 50 GS/s scope).
+    """
+    p = np.asarray(levels, dtype=np.float64)
+    t = np.asarray(times_s, dtype=np.float64)
+    n = p.shape[-1]
+    tau = 1.0 / (2 * math.pi * bandwidth_hz)
+    u = t / step_s
+    k = np.floor(u).astype(np.int64)
+    frac_s = (u - k) * step_s
+    if periodic:
+        two = first_order_lowpass(np.concatenate([p, p]), step_s, bandwidth_hz, initial=p.mean())
+        starts = two[n - 1 : 2 * n - 1]
+        kk = np.mod(k, n)
+        return p[kk] + (starts[kk] - p[kk]) * np.exp(-frac_s / tau)
+    ends = first_order_lowpass(p, step_s, bandwidth_hz, initial=idle)
+    starts = np.concatenate([[idle], ends[:-1]])
+    kk = np.clip(k, 0, n - 1)
+    out = p[kk] + (starts[kk] - p[kk]) * np.exp(-frac_s / tau)
+    after = k >= n
+    if after.any():
+        dt = t[after] - n * step_s
+        out[after] = idle + (ends[-1] - idle) * np.exp(-dt / tau)
+    out[k < 0] = idle
+    return out

@@ -1,0 +1,857 @@
+"""``awg-osc``: the paper's experiment (Fig. 2b) on a Tektronix AWG70002A and DPO72304SX.
+
+Every step the masked input u of Eq. (1) is held for one node interval per
+node, Eq. (2), played by the AWG through the amplifier into the MZM, detected,
+captured by the scope and reduced to N node states.
+
+Input scaling (u in the model's units, where the MZM phase is (pi/4) u;
+DESIGN.md). An AWG sample s in [-1, 1] puts s * Vpp / 2 on the AWG's output
+(Vpp: the channel amplitude), G s Vpp / 2 after an amplifier of voltage gain
+G = 10^(gain_dB / 20), and the MZM phase pi V / (2 V_pi) =
+pi G Vpp s / (4 V_pi). Asking for the phase (pi/4) u gives::
+
+    s = u * V_pi / (G * Vpp)
+
+With the experiment's V_pi 4 V, 30 dB (x31.6) and 0.30 Vpp, s = 0.42 u, so
+|u| > 2.37 is beyond the AWG's range: such samples are clipped to +-1 and
+counted (``episode_stats()["clipped_samples"]``). V_pi comes from the
+calibration file (``labrl calibrate``) when one is given, else from the
+nominal ``v_pi_v``; G is the nominal ``amplifier_gain_db`` (only V_pi / G is
+observable, so the calibration folds the gain's error into V_pi).
+
+Waveform layout, in AWG samples (theta = 0.4 ns is 10 samples at 25 GS/s)::
+
+    | lead (0) | Barker-13 preamble, one chip per node | N nodes of u | tail (0) |
+      marker 1 rises at sample 16 and stays high to the tail (scope trigger)
+
+The AWG's waveform is created once; each step overwrites only the N-node
+data region (``WLISt:WAVeform:DATA "labrl_u",<start>,<n>,#...``).
+
+Locating the response. The optical signal lags the marker by the cable and
+device delays, and the trigger jitters. The calibration stores where the
+preamble starts in the scope record; each step refines that by correlating
+the captured preamble with its expected shape within +-``search_window``
+scope samples. Without a stored delay, ``open()`` measures it once over the
+whole record (zero data, so only the preamble correlates).
+
+Node states. Each node spans 20 scope samples (50 GS/s); the first and last
+``guard_fraction`` of them are skipped (detector edges, jitter) and the rest
+averaged, then normalised to the fraction of the MZM's peak transmission,
+``(volts - dark) / peak`` (cos^2 in [0, 1] plus noise; DESIGN.md), with
+``peak``/``dark`` from the calibration or the nominal ``peak_volts``/``dark_volts``.
+
+Faults. A timeout or a lost connection during a step is retried up to
+``retries`` times (close, reconnect, reconfigure, repeat the step); then
+:class:`labrl.errors.InstrumentError`. An error either instrument reports
+raises at once with its message text. ``close()`` switches the AWG output
+off and stops it on every path (reconnecting once if the session broke),
+and is safe to call twice.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
+
+from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A, marker_bytes
+from drivers.dpo72304sx import DPO72304SX
+from drivers.scpi import ConnectionLost, InstrumentTimeout
+from labrl.backend import ReservoirBackend
+from labrl.errors import InputError, InstrumentError, SafetyError
+
+log = logging.getLogger(__name__)
+
+#: Barker-13: a preamble whose autocorrelation has sidelobes of at most 1/13.
+BARKER13 = np.array([1, 1, 1, 1, 1, -1, -1, 1, 1, -1, 1, -1, 1], dtype=np.float64)
+#: Model phase offset at the operating point (Table 2's phi0, quadrature).
+QUADRATURE_RAD = -math.pi / 4
+CALIBRATION_VERSION = 1
+
+
+# ---------------------------------------------------------------------------
+# Settings (recipe section backend.awg_osc)
+# ---------------------------------------------------------------------------
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class AwgSettings(_Section):
+    """The AWG70002A."""
+
+    resource: str = Field(
+        "TCPIP0::192.0.2.10::inst0::INSTR", description="VISA resource (VXI-11, HiSLIP or SOCKET)"
+    )
+    visa_library: str = Field("@py", description='PyVISA library: "@py" (pyvisa-py) or "@ivi"')
+    timeout_s: float = Field(2.0, gt=0, le=600, description="VISA I/O timeout, s")
+    channel: int = Field(1, ge=1, le=2, description="analog channel driving the amplifier")
+    sample_rate_hz: float = Field(25e9, gt=0, le=25e9, description="DAC rate, Sa/s")
+    waveform: str = Field("labrl_u", min_length=1, max_length=64, description="waveform-list name")
+    run_timeout_s: float = Field(5.0, gt=0, le=600, description="wait for RUN to take effect, s")
+
+
+class ScopeSettings(_Section):
+    """The DPO72304SX."""
+
+    resource: str = Field(
+        "TCPIP0::192.0.2.11::inst0::INSTR", description="VISA resource (VXI-11, HiSLIP or SOCKET)"
+    )
+    visa_library: str = Field("@py", description='PyVISA library: "@py" (pyvisa-py) or "@ivi"')
+    timeout_s: float = Field(2.0, gt=0, le=600, description="VISA I/O timeout, s")
+    sample_rate_hz: float = Field(50e9, gt=0, le=1e11, description="sample rate, Sa/s")
+    signal_channel: int = Field(1, ge=1, le=4, description="channel with the photodetector")
+    trigger_channel: int = Field(2, ge=1, le=4, description="channel with AWG marker 1")
+    trigger_level_v: float = Field(0.5, ge=-5, le=5, description="edge trigger level, V")
+    signal_scale_v_per_div: float = Field(0.035, gt=0, le=1, description="signal V/div")
+    signal_offset_v: float = Field(
+        0.14, ge=-5, le=5, description="signal offset (screen centre), V"
+    )
+    trigger_scale_v_per_div: float = Field(0.2, gt=0, le=1, description="marker channel V/div")
+    horizontal_position_pct: float = Field(
+        0.0, ge=0, le=100, description="trigger position, % of the record before it"
+    )
+    record_length: int | None = Field(
+        None, ge=100, description="samples per record (default: waveform + max_delay_ns)"
+    )
+    max_delay_ns: float = Field(
+        40.0, gt=0, le=10_000, description="largest marker-to-signal delay searched, ns"
+    )
+    arm_timeout_s: float = Field(1.0, gt=0, le=600, description="wait for TRIGger:STATE READY, s")
+    capture_timeout_s: float = Field(
+        1.0, gt=0, le=600, description="wait for *OPC? after trigger, s"
+    )
+
+
+class Settings(_Section):
+    """Recipe section ``backend.awg_osc``."""
+
+    awg: AwgSettings = Field(default_factory=AwgSettings)
+    scope: ScopeSettings = Field(default_factory=ScopeSettings)
+    amplitude_vpp: float = Field(
+        0.30, gt=0, description="AWG amplitude, Vpp (0.25-0.5 and <= safety.max_awg_vpp)"
+    )
+    v_pi_v: float = Field(4.0, gt=0, le=100, description="nominal MZM half-wave voltage, V")
+    amplifier_gain_db: float = Field(30.0, ge=-20, le=60, description="nominal amplifier gain, dB")
+    peak_volts: float = Field(
+        0.28, gt=0, le=10, description="nominal detector V at full transmission"
+    )
+    dark_volts: float = Field(
+        0.0, ge=-10, le=10, description="nominal detector V at zero transmission"
+    )
+    calibration_file: str | None = Field(
+        None, description="JSON written by `labrl calibrate`; null: nominal values"
+    )
+    guard_fraction: float = Field(
+        0.15, ge=0, lt=0.5, description="fraction of each node skipped at each end"
+    )
+    search_window: int = Field(
+        6, ge=0, le=200, description="per-step start refinement, +- scope samples"
+    )
+    preamble_level: float = Field(0.35, gt=0, le=1, description="preamble chip level, AWG units")
+    lead_samples: int = Field(
+        32, ge=16, le=10_000, description="idle AWG samples before the preamble"
+    )
+    retries: int = Field(3, ge=0, le=100, description="retries of a step after a timeout/lost link")
+    retry_delay_s: float = Field(0.5, ge=0, le=600, description="pause before a retry, s")
+
+    @model_validator(mode="after")
+    def _integral_samples(self, info: ValidationInfo) -> Settings:
+        reservoir = (info.context or {}).get("reservoir")
+        if reservoir is None:
+            return self
+        theta_s = reservoir.node_interval_ns * 1e-9
+        for what, rate in (
+            ("awg.sample_rate_hz", self.awg.sample_rate_hz),
+            ("scope.sample_rate_hz", self.scope.sample_rate_hz),
+        ):
+            n = theta_s * rate
+            if round(n) < 1 or abs(n - round(n)) > 1e-6:
+                raise ValueError(
+                    f"{what} {rate:g} gives {n:g} samples per node interval "
+                    f"({reservoir.node_interval_ns} ns); it must be a whole number >= 1"
+                )
+        if self.scope.signal_channel == self.scope.trigger_channel:
+            raise ValueError("scope.signal_channel and scope.trigger_channel must differ")
+        return self
+
+
+# ---------------------------------------------------------------------------
+# Calibration
+# ---------------------------------------------------------------------------
+@dataclass
+class Calibration:
+    """What ``labrl calibrate`` measured; stored as JSON and read by runs.
+
+    Attributes:
+        v_pi_v: MZM half-wave voltage, V (with ``amplifier_gain_db`` as assumed).
+        amplifier_gain_db: amplifier gain assumed in the fit, dB.
+        bias_phase_rad: MZM phase at zero drive; quadrature is -pi/4.
+        peak_volts: detector output at full transmission minus ``dark_volts``, V.
+        dark_volts: detector output at zero transmission, V.
+        delay_samples: scope-record index where the preamble starts, or None.
+        context: settings the delay depends on (rates, record, layout).
+        fit_rms_v: rms residual of the cos^2 fit, V.
+        created_utc, awg_idn, scope_idn: provenance.
+        levels, measured_v: the staircase (AWG units) and its mean response (V).
+    """
+
+    v_pi_v: float
+    amplifier_gain_db: float
+    bias_phase_rad: float
+    peak_volts: float
+    dark_volts: float
+    delay_samples: int | None = None
+    context: dict[str, Any] = field(default_factory=dict)
+    fit_rms_v: float | None = None
+    created_utc: str = ""
+    awg_idn: str = ""
+    scope_idn: str = ""
+    levels: list[float] = field(default_factory=list)
+    measured_v: list[float] = field(default_factory=list)
+
+    def save(self, path: str | Path) -> Path:
+        """Write as JSON (atomically: temp file, then rename)."""
+        path = Path(path)
+        data = {"version": CALIBRATION_VERSION, **asdict(self)}
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Calibration:
+        """Read a calibration file; errors name the file."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(
+                f"{path}: calibration file not found; run `labrl calibrate RECIPE --out {path}` "
+                "or set backend.awg_osc.calibration_file: null for nominal values"
+            ) from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"{path}: unreadable calibration file: {exc}") from None
+        if not isinstance(data, dict) or data.get("version") != CALIBRATION_VERSION:
+            raise InputError(f"{path}: not a version-{CALIBRATION_VERSION} labrl calibration file")
+        data.pop("version")
+        try:
+            cal = cls(**data)
+        except TypeError as exc:
+            raise InputError(f"{path}: malformed calibration file: {exc}") from None
+        if not (cal.v_pi_v > 0 and cal.peak_volts > 0):
+            raise InputError(f"{path}: calibration has non-positive v_pi_v or peak_volts")
+        return cal
+
+
+def bias_drift_rad(bias_phase_rad: float) -> float:
+    """Signed distance of a bias phase from quadrature (-pi/4), wrapped to [-pi/2, pi/2)."""
+    return (bias_phase_rad - QUADRATURE_RAD + math.pi / 2) % math.pi - math.pi / 2
+
+
+# ---------------------------------------------------------------------------
+# Waveform layout and node extraction (pure, unit-tested on synthetic traces)
+# ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Layout:
+    """Where everything sits in the AWG waveform and the scope record.
+
+    Attributes:
+        n_nodes: N.
+        awg_spn: AWG samples per node interval (10 at 25 GS/s).
+        scope_spn: scope samples per node interval (20 at 50 GS/s).
+        lead: idle AWG samples before the preamble.
+        marker_edge: AWG sample where marker 1 rises.
+        length: total AWG samples (padded to the AWG's granularity).
+        preamble_level: chip amplitude, AWG units.
+    """
+
+    n_nodes: int
+    awg_spn: int
+    scope_spn: int
+    lead: int
+    marker_edge: int
+    length: int
+    preamble_level: float
+
+    @classmethod
+    def build(
+        cls,
+        n_nodes: int,
+        awg_spn: int,
+        scope_spn: int,
+        lead: int = 32,
+        preamble_level: float = 0.35,
+        min_length: int = 1,
+        granularity: int = 1,
+    ) -> Layout:
+        """Lay out lead, preamble, data and tail; pad to ``min_length`` and ``granularity``."""
+        body = lead + (len(BARKER13) + n_nodes) * awg_spn + lead
+        length = max(body, min_length)
+        length = int(math.ceil(length / granularity) * granularity)
+        return cls(n_nodes, awg_spn, scope_spn, lead, lead // 2, length, preamble_level)
+
+    @property
+    def preamble_len(self) -> int:
+        """Preamble length, AWG samples."""
+        return len(BARKER13) * self.awg_spn
+
+    @property
+    def data_start(self) -> int:
+        """First AWG sample of node 0."""
+        return self.lead + self.preamble_len
+
+    @property
+    def data_len(self) -> int:
+        """AWG samples of the N nodes."""
+        return self.n_nodes * self.awg_spn
+
+    @property
+    def ratio(self) -> float:
+        """Scope samples per AWG sample (2 at 50 / 25 GS/s)."""
+        return self.scope_spn / self.awg_spn
+
+    def base_samples(self) -> np.ndarray:
+        """The whole waveform with zero data: lead, preamble, zeros, tail (float32)."""
+        x = np.zeros(self.length, dtype=np.float32)
+        x[self.lead : self.data_start] = np.repeat(BARKER13 * self.preamble_level, self.awg_spn)
+        return x
+
+    def markers(self) -> np.ndarray:
+        """Marker bytes: marker 1 low, rising at ``marker_edge``, high until the tail."""
+        m1 = np.zeros(self.length, dtype=bool)
+        m1[self.marker_edge : self.data_start + self.data_len] = True
+        return marker_bytes(m1)
+
+    def preamble_template(self, transfer: Any | None = None) -> np.ndarray:
+        """Expected scope trace of the preamble and half a node of lead before it, zero mean.
+
+        ``transfer(s)`` maps AWG units to detector volts; None uses the chip
+        levels themselves (for a search that must not assume the slope).
+        """
+        ctx = self.scope_spn // 2
+        chips = np.repeat(BARKER13 * self.preamble_level, self.scope_spn)
+        s = np.concatenate([np.zeros(ctx), chips])
+        t = np.asarray(transfer(s), dtype=np.float64) if transfer is not None else s
+        return t - t.mean()
+
+    @property
+    def template_offset(self) -> int:
+        """Scope samples of lead inside :meth:`preamble_template` before the preamble."""
+        return self.scope_spn // 2
+
+    @property
+    def data_offset(self) -> int:
+        """Scope samples from the preamble's start to node 0."""
+        return int(round(self.preamble_len * self.ratio))
+
+
+def find_preamble(
+    record: np.ndarray, template: np.ndarray, offset: int, signed: bool = False
+) -> tuple[int, float]:
+    """Search the whole record for the preamble; return (start index, normalised score).
+
+    The start index is where the preamble (not the template's lead) begins.
+    ``signed=False`` accepts an inverted response (bias on the other slope).
+    """
+    r = np.asarray(record, dtype=np.float64)
+    if r.size < template.size:
+        raise InstrumentError(f"record of {r.size} samples is shorter than the preamble")
+    c = np.correlate(r - r.mean(), template, mode="valid")
+    k = int(np.argmax(c if signed else np.abs(c)))
+    win = r[k : k + template.size]
+    norm = float(np.linalg.norm(template) * np.linalg.norm(win - win.mean())) or 1.0
+    return k + offset, float(c[k] / norm)
+
+
+def refine_start(
+    record: np.ndarray, template: np.ndarray, offset: int, expected: int, window: int
+) -> int:
+    """Preamble start near ``expected`` (+-``window`` samples) by correlation with ``template``.
+
+    The template has zero mean, so a window's own mean needs no removal.
+    """
+    lo = expected - offset - window
+    hi = expected - offset + window + template.size
+    if lo < 0 or hi > record.size:
+        raise InstrumentError(
+            f"preamble expected at sample {expected} +- {window} lies outside the "
+            f"{record.size}-sample record; recalibrate (labrl calibrate) or raise max_delay_ns"
+        )
+    if window == 0:
+        return expected
+    scores = sliding_window_view(record[lo:hi], template.size) @ template
+    return lo + int(np.argmax(scores)) + offset
+
+
+def extract_nodes(record: np.ndarray, start: int, n_nodes: int, spn: int, guard: int) -> np.ndarray:
+    """Mean of each node's central ``spn - 2 guard`` scope samples, from index ``start``.
+
+    Returns ``(n_nodes,)`` float64 volts.
+    """
+    stop = start + n_nodes * spn
+    if start < 0 or stop > record.size:
+        raise InstrumentError(
+            f"nodes span samples {start} to {stop} but the record has {record.size}; "
+            "raise scope.record_length or recalibrate"
+        )
+    block = record[start:stop].reshape(n_nodes, spn)
+    return block[:, guard : spn - guard].mean(axis=1)
+
+
+def guard_samples(guard_fraction: float, spn: int) -> int:
+    """Scope samples skipped at each end of a node (at least one kept)."""
+    return min(int(round(guard_fraction * spn)), (spn - 1) // 2)
+
+
+# ---------------------------------------------------------------------------
+# The backend
+# ---------------------------------------------------------------------------
+_TIMING_KEYS = (
+    "upload_ms",
+    "arm_ms",
+    "trigger_ms",
+    "capture_ms",
+    "fetch_ms",
+    "extract_ms",
+    "step_ms",
+)
+
+
+class AwgOscBackend(ReservoirBackend):
+    """The reservoir as the instruments see it: AWG70002A -> amplifier -> MZM -> PD -> DPO72304SX.
+
+    Shapes and units:
+        ``respond(u)``: u ``(N,)`` float in model units (MZM phase (pi/4) u);
+        returns ``(N,)`` float64, fraction of peak transmission (about 0-1).
+
+    Not deterministic: measurement noise and trigger jitter differ every step.
+    """
+
+    name: ClassVar[str] = "awg-osc"
+    Settings: ClassVar[type[BaseModel]] = Settings
+    deterministic: ClassVar[bool] = False
+
+    def __init__(self, recipe: Any, settings: Settings, rng: np.random.Generator):
+        super().__init__(recipe, settings, rng)
+        s: Settings = settings
+        self.max_vpp = float(recipe.safety.max_awg_vpp)
+        theta_s = recipe.reservoir.node_interval_ns * 1e-9
+        self.awg_spn = int(round(theta_s * s.awg.sample_rate_hz))
+        self.scope_spn = int(round(theta_s * s.scope.sample_rate_hz))
+        self.guard = guard_samples(s.guard_fraction, self.scope_spn)
+        self.calibration: Calibration | None = (
+            Calibration.load(s.calibration_file) if s.calibration_file else None
+        )
+        self.awg: AWG70002A | None = None
+        self.scope: DPO72304SX | None = None
+        self.layout: Layout | None = None
+        self.delay_samples: int | None = None
+        self.record_length: int = 0
+        self._opened = False
+        self._closed = False
+        self._buf = np.zeros(self.n_nodes * self.awg_spn, dtype=np.float32)
+        self._template = np.zeros(0)
+        self._reset_stats()
+        self.last_record: np.ndarray | None = None
+        self.last_start: int | None = None
+
+    # -- conversion --------------------------------------------------------
+    @property
+    def v_pi_v(self) -> float:
+        """MZM half-wave voltage used, V (calibrated or nominal)."""
+        return self.calibration.v_pi_v if self.calibration else self.settings.v_pi_v
+
+    @property
+    def amplifier_gain_db(self) -> float:
+        """Amplifier gain used, dB (as assumed by the calibration, or nominal)."""
+        if self.calibration:
+            return self.calibration.amplifier_gain_db
+        return self.settings.amplifier_gain_db
+
+    @property
+    def samples_per_u(self) -> float:
+        """AWG sample per unit of u: ``V_pi / (G Vpp)`` (module docstring)."""
+        gain = 10 ** (self.amplifier_gain_db / 20)
+        return self.v_pi_v / (gain * self.settings.amplitude_vpp)
+
+    @property
+    def peak_volts(self) -> float:
+        """Detector volts at full transmission above dark, V."""
+        return self.calibration.peak_volts if self.calibration else self.settings.peak_volts
+
+    @property
+    def dark_volts(self) -> float:
+        """Detector volts at zero transmission, V."""
+        return self.calibration.dark_volts if self.calibration else self.settings.dark_volts
+
+    @property
+    def bias_phase_rad(self) -> float:
+        """MZM phase at zero drive (calibrated, else quadrature -pi/4)."""
+        return self.calibration.bias_phase_rad if self.calibration else QUADRATURE_RAD
+
+    def transfer(self, s: np.ndarray) -> np.ndarray:
+        """Expected detector volts for AWG units ``s`` (cos^2 with the calibration)."""
+        k = math.pi / 4 / self.samples_per_u  # phase per AWG unit
+        return (
+            self.dark_volts + self.peak_volts * np.cos(k * np.asarray(s) + self.bias_phase_rad) ** 2
+        )
+
+    # -- safety -------------------------------------------------------------
+    def check_safety(self) -> None:
+        """Refuse an amplitude outside 0.25-0.5 Vpp or above safety.max_awg_vpp (nothing sent)."""
+        vpp = self.settings.amplitude_vpp
+        if not (AMPLITUDE_VPP[0] <= vpp <= AMPLITUDE_VPP[1]) or vpp > self.max_vpp:
+            raise SafetyError(
+                f"backend.awg_osc.amplitude_vpp {vpp:g} Vpp refused: allowed "
+                f"{AMPLITUDE_VPP[0]} to {min(self.max_vpp, AMPLITUDE_VPP[1]):g} Vpp "
+                f"(safety.max_awg_vpp {self.max_vpp:g}; AWG70002A {AMPLITUDE_VPP[0]} to "
+                f"{AMPLITUDE_VPP[1]} Vpp); nothing was sent to the instruments"
+            )
+
+    # -- lifecycle -------------------------------------------------------------
+    def open(self) -> None:
+        """Check safety, connect both instruments, configure them, find the delay. Idempotent."""
+        if self._opened:
+            return
+        self.check_safety()
+        self._closed = False
+        try:
+            self._connect_and_configure()
+            if self.delay_samples is None:
+                self.delay_samples = self.measure_delay()
+        except BaseException:
+            self.close()
+            raise
+        self._opened = True
+        self._warn_bias()
+
+    def _warn_bias(self) -> None:
+        if self.calibration is None:
+            log.warning(
+                "awg-osc: no calibration file; nominal V_pi %.3g V, gain %.3g dB, peak %.3g V "
+                "(run `labrl calibrate` for calibrated node states)",
+                self.settings.v_pi_v,
+                self.settings.amplifier_gain_db,
+                self.settings.peak_volts,
+            )
+        elif abs(bias_drift_rad(self.calibration.bias_phase_rad)) > 0.1:
+            log.warning(
+                "awg-osc: calibrated MZM bias is %.3f rad off quadrature; check the bias control",
+                bias_drift_rad(self.calibration.bias_phase_rad),
+            )
+
+    def _make_instruments(self) -> None:
+        s = self.settings
+        self.awg = AWG70002A(
+            s.awg.resource,
+            max_vpp=min(self.max_vpp, AMPLITUDE_VPP[1]),
+            visa_library=s.awg.visa_library,
+            timeout_s=s.awg.timeout_s,
+        )
+        self.scope = DPO72304SX(
+            s.scope.resource, visa_library=s.scope.visa_library, timeout_s=s.scope.timeout_s
+        )
+
+    def _connect_and_configure(self) -> None:
+        if self.awg is None or self.scope is None:
+            self._make_instruments()
+        self.awg.open()
+        self.scope.open()
+        self.configure_awg()
+        self.configure_scope()
+
+    def configure_awg(self) -> None:
+        """Configure the AWG for triggered play of the step waveform (output on, running)."""
+        s, awg = self.settings, self.awg
+        ch = awg.channel(s.awg.channel)
+        # Safe state first: whatever ran before, nothing plays while we reconfigure.
+        ch.output_enabled = False
+        awg.stop()
+        awg.sample_rate_hz = s.awg.sample_rate_hz
+        self.layout = Layout.build(
+            self.n_nodes,
+            self.awg_spn,
+            self.scope_spn,
+            lead=s.lead_samples,
+            preamble_level=s.preamble_level,
+            min_length=awg.min_waveform_length,
+            granularity=max(1, awg.waveform_granularity),
+        )
+        name = s.awg.waveform
+        if name in awg.waveform_names():
+            awg.delete_waveform(name)  # stopped above, so this cannot stop a play
+        awg.new_waveform(name, self.layout.length)
+        awg.upload_waveform(name, self.layout.base_samples(), self.layout.markers())
+        ch.waveform = name
+        ch.amplitude_vpp = s.amplitude_vpp
+        ch.run_mode = "TRIGgered"
+        ch.trigger_input = "ATRigger"
+        ch.output_enabled = True
+        awg.run()
+        awg.check_errors(context="configuring the AWG")
+        awg.poll("AWGControl:RSTate?", lambda r: r.strip() in ("1", "2"), s.awg.run_timeout_s)
+
+    def configure_scope(self) -> None:
+        """Configure the scope for one triggered record of the signal channel."""
+        s, scope, lay = self.settings.scope, self.scope, self.layout
+        n = s.record_length
+        if n is None:
+            span = s.max_delay_ns * 1e-9 * s.sample_rate_hz + lay.length * lay.ratio
+            n = int(math.ceil((span + 2 * self.settings.search_window + 100) / 1000) * 1000)
+        self.record_length = n
+        scope.horizontal_mode = "MANual"
+        scope.sample_rate_hz = s.sample_rate_hz
+        scope.record_length = n
+        scope.horizontal_position_pct = s.horizontal_position_pct
+        sig, trg = scope.channel(s.signal_channel), scope.channel(s.trigger_channel)
+        sig.scale_v_per_div = s.signal_scale_v_per_div
+        sig.offset_v = s.signal_offset_v
+        trg.scale_v_per_div = s.trigger_scale_v_per_div
+        scope.trigger_source = f"CH{s.trigger_channel}"
+        scope.trigger_slope = "RISe"
+        trg.trigger_level_v = s.trigger_level_v
+        scope.acquire_mode = "SAMple"
+        scope.stop_after = "SEQuence"
+        scope.data_source = f"CH{s.signal_channel}"
+        scope.data_encoding = "SRIbinary"
+        scope.byte_width = 1
+        scope.data_start = 1
+        scope.data_stop = n
+        scope.check_errors(context="configuring the scope")
+        scope.read_preamble()
+        self._use_calibrated_delay()
+        self._template = self.layout.preamble_template(self.transfer)
+
+    def delay_context(self) -> dict[str, Any]:
+        """The settings a stored delay is valid for."""
+        s, lay = self.settings, self.layout
+        return {
+            "awg_sample_rate_hz": s.awg.sample_rate_hz,
+            "scope_sample_rate_hz": s.scope.sample_rate_hz,
+            "record_length": self.record_length,
+            "horizontal_position_pct": s.scope.horizontal_position_pct,
+            "lead_samples": lay.lead,
+            "marker_edge": lay.marker_edge,
+            "trigger_channel": s.scope.trigger_channel,
+            "trigger_level_v": s.scope.trigger_level_v,
+        }
+
+    def _use_calibrated_delay(self) -> None:
+        cal = self.calibration
+        if self.delay_samples is not None or cal is None or cal.delay_samples is None:
+            return
+        if cal.context == self.delay_context():
+            self.delay_samples = int(cal.delay_samples)
+        else:
+            log.warning(
+                "awg-osc: the calibration's delay was measured with other settings (%s); "
+                "measuring it again",
+                {k: v for k, v in cal.context.items() if self.delay_context().get(k) != v},
+            )
+
+    def close(self) -> None:
+        """AWG output off and stopped (reconnecting once if needed), then disconnect. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._opened = False
+        awg, scope = self.awg, self.scope
+        try:
+            if awg is not None:
+                self._safe_shutdown_awg(awg)
+        finally:
+            for inst in (awg, scope):
+                if inst is not None:
+                    inst.close()
+
+    def _safe_shutdown_awg(self, awg: AWG70002A) -> None:
+        for attempt in (0, 1):
+            try:
+                if not awg.is_open:
+                    awg.open()
+                awg.safe_shutdown()
+                return
+            except Exception as exc:
+                awg.close()  # a broken session: a fresh one for the second try
+                if attempt:
+                    log.error("awg-osc: could not switch the AWG output off: %s", exc)
+
+    def reset(self) -> None:
+        """Start of an episode: nothing to do (no feedback loop in the experiment)."""
+
+    # -- one step ----------------------------------------------------------------
+    def encode(self, u: np.ndarray) -> tuple[np.ndarray, int]:
+        """u -> AWG data samples (Eq. (2): each node held ``awg_spn`` samples) and clip count.
+
+        Returns the float32 buffer (reused between calls) and the number of
+        AWG samples clipped to +-1.
+        """
+        x = np.asarray(u, dtype=np.float64) * self.samples_per_u
+        if x.shape != (self.n_nodes,):
+            raise ValueError(f"u: expected shape ({self.n_nodes},), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("u: contains NaN or infinity")
+        over = int(np.count_nonzero(np.abs(x) > 1.0)) * self.awg_spn
+        np.clip(x, -1.0, 1.0, out=x)
+        self._buf.reshape(self.n_nodes, self.awg_spn)[:] = x[:, None]
+        return self._buf, over
+
+    def play_and_capture(self, data: np.ndarray, t: dict[str, float] | None = None) -> np.ndarray:
+        """Upload the data region, arm, trigger, wait and fetch one record (volts)."""
+        s, awg, scope, lay = self.settings, self.awg, self.scope, self.layout
+        if awg is None or scope is None or lay is None or not awg.is_open or not scope.is_open:
+            raise ConnectionLost("awg-osc: instruments are not connected")
+        t0 = time.perf_counter()
+        awg.upload_waveform(s.awg.waveform, data, start=lay.data_start)
+        t1 = time.perf_counter()
+        scope.arm(s.scope.arm_timeout_s)
+        t2 = time.perf_counter()
+        awg.trigger()
+        t3 = time.perf_counter()
+        scope.wait(s.scope.capture_timeout_s)
+        t4 = time.perf_counter()
+        record = scope.fetch_volts()
+        t5 = time.perf_counter()
+        if t is not None:
+            t["upload_ms"] = (t1 - t0) * 1e3
+            t["arm_ms"] = (t2 - t1) * 1e3
+            t["trigger_ms"] = (t3 - t2) * 1e3
+            t["capture_ms"] = (t4 - t3) * 1e3
+            t["fetch_ms"] = (t5 - t4) * 1e3
+        return record
+
+    def nodes_from_record(self, record: np.ndarray) -> np.ndarray:
+        """Locate the preamble near the stored delay, average each node, normalise."""
+        lay = self.layout
+        start = refine_start(
+            record,
+            self._template,
+            lay.template_offset,
+            self.delay_samples,
+            self.settings.search_window,
+        )
+        self.last_start = start
+        volts = extract_nodes(
+            record, start + lay.data_offset, self.n_nodes, self.scope_spn, self.guard
+        )
+        return (volts - self.dark_volts) * (1.0 / self.peak_volts)
+
+    def respond(self, u: np.ndarray) -> np.ndarray:
+        """Node states for one input (retrying a step after a timeout or lost connection)."""
+        if not self._opened:
+            raise InstrumentError("awg-osc: respond() before open()")
+        t_start = time.perf_counter()
+        data, clipped = self.encode(u)
+        times: dict[str, float] = {}
+        for attempt in range(self.settings.retries + 1):
+            try:
+                record = self.play_and_capture(data, times)
+                break
+            except (ConnectionLost, InstrumentTimeout) as exc:
+                self._stats["retries"] += 1
+                if attempt == self.settings.retries:
+                    raise InstrumentError(
+                        f"awg-osc: step failed after {self.settings.retries} retries: {exc}"
+                    ) from exc
+                log.warning("awg-osc: %s; reconnecting (retry %d)", exc, attempt + 1)
+                self._reconnect()
+        t_ex = time.perf_counter()
+        nodes = self.nodes_from_record(record)
+        t_end = time.perf_counter()
+        self.last_record = record
+        times["extract_ms"] = (t_end - t_ex) * 1e3
+        times["step_ms"] = (t_end - t_start) * 1e3
+        st = self._stats
+        for k in _TIMING_KEYS:
+            st[k] += times[k]
+        st["steps"] += 1
+        st["clipped_samples"] += clipped
+        return nodes
+
+    def _reconnect(self) -> None:
+        time.sleep(self.settings.retry_delay_s)
+        for inst in (self.awg, self.scope):
+            if inst is not None:
+                inst.close()
+        try:
+            self._connect_and_configure()
+        except (ConnectionLost, InstrumentTimeout) as exc:
+            # Counted as a failed attempt: the next play sees the closed sessions.
+            log.warning("awg-osc: reconnect failed: %s", exc)
+            for inst in (self.awg, self.scope):
+                if inst is not None:
+                    inst.close()
+
+    # -- delay measurement (also used by `labrl calibrate`) ---------------------------
+    def measure_delay(self, repeats: int = 3) -> int:
+        """Find where the preamble starts in the record, over the whole record (zero data)."""
+        lay = self.layout
+        zeros = np.zeros(lay.data_len, dtype=np.float32)
+        template = lay.preamble_template(None)
+        found = []
+        for _ in range(repeats):
+            record = self.play_and_capture(zeros)
+            start, score = find_preamble(record, template, lay.template_offset)
+            if abs(score) < 0.5:
+                raise InstrumentError(
+                    f"awg-osc: no preamble found in the scope record (correlation {score:.2f}); "
+                    "check the wiring (AWG ch1 -> MZM -> PD -> scope signal channel, marker 1 -> "
+                    "trigger channel) and scope.max_delay_ns"
+                )
+            found.append(start)
+        delay = int(np.median(found))
+        log.info("awg-osc: preamble starts at scope sample %d (%s)", delay, found)
+        return delay
+
+    # -- records ------------------------------------------------------------------
+    def _reset_stats(self) -> None:
+        self._stats: dict[str, float] = dict.fromkeys(_TIMING_KEYS, 0.0)
+        self._stats.update(steps=0, clipped_samples=0, retries=0)
+
+    def episode_stats(self) -> dict[str, float]:
+        """Mean per-step timings (ms), clipped AWG samples and retries since the last call."""
+        st = self._stats
+        n = max(1, int(st["steps"]))
+        out = {k: round(st[k] / n, 4) for k in _TIMING_KEYS}
+        out["clipped_samples"] = int(st["clipped_samples"])
+        out["clipped_fraction"] = round(
+            st["clipped_samples"] / (n * self.n_nodes * self.awg_spn), 6
+        )
+        out["retries"] = int(st["retries"])
+        self._reset_stats()
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        """Identity (both *IDN?), conversion, calibration and layout for meta.json."""
+        d = super().describe()
+        cal = self.calibration
+        d.update(
+            awg_idn=self.awg.idn if self.awg else "",
+            scope_idn=self.scope.idn if self.scope else "",
+            samples_per_u=self.samples_per_u,
+            v_pi_v=self.v_pi_v,
+            amplifier_gain_db=self.amplifier_gain_db,
+            peak_volts=self.peak_volts,
+            dark_volts=self.dark_volts,
+            bias_phase_rad=self.bias_phase_rad,
+            calibration=(
+                {"file": self.settings.calibration_file, "created_utc": cal.created_utc}
+                if cal
+                else "nominal"
+            ),
+            delay_samples=self.delay_samples,
+            record_length=self.record_length,
+            awg_samples_per_node=self.awg_spn,
+            scope_samples_per_node=self.scope_spn,
+            guard_samples=self.guard,
+            waveform_length=self.layout.length if self.layout else None,
+        )
+        return d

@@ -1,0 +1,164 @@
+"""The optical bench between the emulated AWG and scope (wiring of HW_CONTRACT.md).
+
+AWG channel 1 analog out -> amplifier -> MZM -> photodetector -> scope CH1;
+AWG channel 1 marker 1 (1.0 V high, 0 V low) -> scope CH2. The physics is
+:class:`sim_backend.optics.OpticalChain`: the AWG's zero-order-hold samples
+(at its sample rate and amplitude) drive the MZM through the amplifier gain,
+the detected power goes through the detector's first-order low-pass, which is
+evaluated exactly at the scope's sample instants (any rate, any sub-sample
+shift), then the detector noise is added per scope sample.
+
+Time origin: the first AWG sample of a play is output at t = 0. The scope
+triggers on its edge source; the CH1 signal reaches the scope
+``cable_delay_ns`` after the marker, and every trigger carries a Gaussian
+jitter of ``trigger_jitter_ps`` rms (the record's time base moves with it).
+Between plays the analog output rests at its offset voltage and the markers
+are low, so a marker that is high at sample 0 gives a rising edge at t = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_backend.optics import OpticalChain, zoh_lowpass_at
+
+
+@dataclass(frozen=True)
+class Play:
+    """One waveform play of AWG channel 1, as the bench sees it.
+
+    Attributes:
+        volts: analog output per AWG sample, V (amplitude and offset applied).
+        marker1: marker 1 per sample (True = high).
+        sample_rate_hz: AWG sample rate, Hz.
+        idle_volts: analog output before and after the play, V.
+        periodic: True for continuous play (the waveform repeats forever).
+    """
+
+    volts: np.ndarray
+    marker1: np.ndarray
+    sample_rate_hz: float
+    idle_volts: float = 0.0
+    periodic: bool = False
+
+
+class Bench:
+    """Couples the instruments: plays from the AWG become signals at the scope inputs."""
+
+    def __init__(
+        self,
+        chain: OpticalChain,
+        cable_delay_ns: float = 12.0,
+        trigger_jitter_ps: float = 20.0,
+        marker_high_v: float = 1.0,
+        scope_noise_v: float = 0.5e-3,
+        seed: int | None = 0,
+    ):
+        self.chain = chain
+        self.cable_delay_s = cable_delay_ns * 1e-9
+        self.trigger_jitter_s = trigger_jitter_ps * 1e-12
+        self.marker_high_v = marker_high_v
+        self.scope_noise_v = scope_noise_v
+        self.rng = np.random.default_rng(seed)
+        self.scope = None  # set by the emulator; must have on_play(play) / on_continuous()
+        self.continuous: Play | None = None
+
+    # -- events from the AWG -------------------------------------------------
+    def play(self, play: Play) -> None:
+        """A triggered play has started now."""
+        if self.scope is not None:
+            self.scope.on_play(play)
+
+    def set_continuous(self, play: Play | None) -> None:
+        """The AWG started (or stopped, None) playing continuously."""
+        self.continuous = play
+        if self.scope is not None and play is not None:
+            self.scope.on_continuous()
+
+    # -- signals -------------------------------------------------------------
+    def detector_volts(self, play: Play, times_s: np.ndarray) -> np.ndarray:
+        """Noise-free detector output at the MZM output times ``times_s`` (play time), V."""
+        levels = self.chain.detector_levels(play.volts)
+        idle = float(self.chain.detector_levels(np.asarray(play.idle_volts)))
+        return zoh_lowpass_at(
+            levels,
+            1.0 / play.sample_rate_hz,
+            self.chain.detector_bandwidth_hz,
+            times_s,
+            idle,
+            periodic=play.periodic,
+        )
+
+    def marker_volts(self, play: Play, times_s: np.ndarray) -> np.ndarray:
+        """Marker 1 output at ``times_s``, V (ideal edges)."""
+        n = play.marker1.shape[0]
+        k = np.floor(np.asarray(times_s) * play.sample_rate_hz).astype(np.int64)
+        if play.periodic:
+            high = play.marker1[np.mod(k, n)]
+        else:
+            inside = (k >= 0) & (k < n)
+            high = np.zeros(k.shape, dtype=bool)
+            high[inside] = play.marker1[k[inside]]
+        return high * self.marker_high_v
+
+    def channel_volts(self, play: Play, channel: int, times_s: np.ndarray) -> np.ndarray:
+        """Noise-free signal at scope input ``channel`` (1-4) at scope times ``times_s``, V."""
+        if channel == 1:
+            return self.detector_volts(play, times_s - self.cable_delay_s)
+        if channel == 2:
+            return self.marker_volts(play, times_s)
+        return np.zeros_like(np.asarray(times_s, dtype=np.float64))
+
+    def noise_volts(self, channel: int) -> float:
+        """Rms noise at a scope input: the detector's plus the scope's own, V."""
+        own = self.scope_noise_v
+        if channel == 1:
+            return float(np.hypot(self.chain.noise_v, own))
+        return own
+
+    def find_edge(self, play: Play, channel: int, level_v: float, slope: str) -> float | None:
+        """Time of the first trigger crossing on ``channel`` (play time, s), or None.
+
+        ``slope`` is ``"RISe"``, ``"FALL"`` or ``"EITHer"``. Only CH1 and CH2
+        carry signals; the others never trigger.
+        """
+        dt = 1.0 / play.sample_rate_hz
+        if channel == 2:
+            m = play.marker1.astype(bool)
+            if not 0.0 < level_v < self.marker_high_v:
+                return None
+            prev = np.concatenate([[m[-1] if play.periodic else False], m[:-1]])
+            rising = np.flatnonzero(m & ~prev)
+            falling = np.flatnonzero(~m & prev)
+            if not play.periodic and m[-1]:
+                falling = np.append(falling, m.shape[0])
+            return _first(rising, falling, slope, dt)
+        if channel == 1:
+            n = play.volts.shape[0]
+            t = np.arange(n + 1) * dt + self.cable_delay_s
+            v = self.detector_volts(play, t - self.cable_delay_s)
+            above = v >= level_v
+            up = np.flatnonzero(above[1:] & ~above[:-1]) + 1
+            down = np.flatnonzero(~above[1:] & above[:-1]) + 1
+            k = _first(up, down, slope, 1.0)
+            if k is None:
+                return None
+            i = int(k)
+            v0, v1 = v[i - 1], v[i]
+            frac = 0.0 if v1 == v0 else (level_v - v0) / (v1 - v0)
+            return float(t[i - 1] + frac * dt)
+        return None
+
+
+def _first(rising: np.ndarray, falling: np.ndarray, slope: str, scale: float) -> float | None:
+    if slope == "RISe":
+        idx = rising
+    elif slope == "FALL":
+        idx = falling
+    else:
+        idx = np.concatenate([rising, falling])
+    if idx.size == 0:
+        return None
+    return float(idx.min()) * scale

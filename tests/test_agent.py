@@ -1,0 +1,129 @@
+"""Eq. (3)-(4): the readout, the compiled sequential update and the epsilon schedule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from labrl.agent import LinearQAgent, epsilon_at, initial_weights
+from labrl.replay import ReplayMemory
+from labrl.update_kernel import (
+    all_finite,
+    mean_update,
+    reference_sequential_update,
+    sequential_update,
+)
+
+
+def memory_with(rng, size=500, n=600, n_actions=2, p_term=0.1):
+    m = ReplayMemory(size, n)
+    for _ in range(size):
+        m.add(
+            rng.random(n, dtype=np.float32),
+            int(rng.integers(n_actions)),
+            float(rng.choice([0.0, -1.0])),
+            rng.random(n, dtype=np.float32),
+            bool(rng.random() < p_term),
+        )
+    return m
+
+
+def test_epsilon_schedule():
+    assert epsilon_at(0, 0.01, 0.04) == 1.0
+    assert epsilon_at(25, 0.01, 0.04) == pytest.approx(0.01 + 0.99 * np.exp(-1.0))
+    assert epsilon_at(10_000, 0.01, 0.04) == pytest.approx(0.01)
+
+
+def test_initial_weights_in_range():
+    w = initial_weights(np.random.default_rng(0), 3, 600, 0.1)
+    assert w.dtype == np.float32 and w.shape == (3, 600)
+    assert w.min() >= -0.1 and w.max() <= 0.1 and w.std() > 0.05
+
+
+@pytest.mark.parametrize("n_actions", [2, 3])
+def test_compiled_sequential_update_equals_plain_sequential(n_actions):
+    rng = np.random.default_rng(1)
+    m = memory_with(rng, n_actions=n_actions)
+    w = initial_weights(rng, n_actions, 600)
+    idx = rng.integers(0, m.size, 256)
+    args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
+    ref = reference_sequential_update(w, *args)
+    got = w.copy()
+    assert sequential_update(got, *args)
+    assert np.abs(got - w).max() > 1e-3  # it did move
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
+
+
+def test_sequential_differs_from_one_averaged_step():
+    rng = np.random.default_rng(2)
+    m = memory_with(rng)
+    w = initial_weights(rng, 2, 600)
+    idx = rng.integers(0, m.size, 256)
+    args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
+    seq, mean = w.copy(), w.copy()
+    sequential_update(seq, *args)
+    mean_update(mean, *args, np.zeros_like(w))
+    # the averaged step: alpha/B sum_j delta_j v_j, all deltas from the same weights
+    expected = w.astype(np.float64)
+    grad = np.zeros_like(expected)
+    for k in idx:
+        target = m.reward[k] + (0 if m.terminated[k] else 0.995 * np.max(w @ m.v_next[k]))
+        grad[m.action[k]] += (target - w[m.action[k]] @ m.v[k]) * m.v[k]
+    np.testing.assert_allclose(mean, expected + 4e-4 / 256 * grad, rtol=1e-4, atol=2e-6)
+    assert np.abs(seq - mean).max() > 1e-4
+
+
+def test_terminated_transitions_do_not_bootstrap():
+    n = 4
+    m = ReplayMemory(2, n)
+    v = np.ones(n, np.float32)
+    m.add(v, 0, -1.0, 10 * v, terminated=True)
+    m.add(v, 0, -1.0, 10 * v, terminated=False)
+    w = np.zeros((2, n), np.float32)
+    w[1] = 1.0  # max_a w_a . v' = 40 if bootstrapped
+    for k, bootstrap in ((0, 0.0), (1, 40.0)):
+        got = w.copy()
+        sequential_update(
+            got, m.v, m.action, m.reward, m.v_next, m.terminated, np.array([k]), 0.1, 0.5
+        )
+        delta = -1.0 + 0.5 * bootstrap
+        np.testing.assert_allclose(got[0], 0.1 * delta * v)
+
+
+def test_divergence_is_reported():
+    n = 4
+    m = ReplayMemory(1, n)
+    m.add(np.full(n, 1e30, np.float32), 0, 1.0, np.full(n, 1e30, np.float32), False)
+    w = np.ones((2, n), np.float32)
+    assert all_finite(w)
+    sequential_update(
+        w, m.v, m.action, m.reward, m.v_next, m.terminated, np.zeros(4, np.int64), 1.0, 0.9
+    )
+    assert not all_finite(w)
+    agent = LinearQAgent(np.ones((2, n), np.float32), 1.0, 0.9, np.random.default_rng(0))
+    assert not agent.learn(m, 4)
+
+
+def test_act_is_greedy_at_zero_epsilon_and_random_at_one():
+    rng = np.random.default_rng(0)
+    w = np.zeros((3, 5), np.float32)
+    w[2] = 1
+    agent = LinearQAgent(w, 1e-3, 0.9, rng)
+    v = np.ones(5, np.float32)
+    assert agent.q_values(v).tolist() == [0, 0, 5]
+    assert {agent.act(v, 0.0) for _ in range(50)} == {2}
+    assert {agent.act(v, 1.0) for _ in range(200)} == {0, 1, 2}
+
+
+def test_learn_moves_q_toward_target():
+    rng = np.random.default_rng(3)
+    n = 20
+    m = ReplayMemory(10, n)
+    v = rng.random(n, dtype=np.float32)
+    for _ in range(10):
+        m.add(v, 0, -1.0, v, True)
+    agent = LinearQAgent(np.zeros((2, n), np.float32), 0.05, 0.9, rng)
+    for _ in range(20):
+        agent.learn(m, 8)
+    assert agent.q_values(v)[0] == pytest.approx(-1.0, abs=1e-3)
+    assert agent.q_values(v)[1] == 0.0
