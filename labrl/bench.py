@@ -58,7 +58,7 @@ def time_per_call(
 
 def collect(backend: str | None = None, quick: bool = False) -> dict[str, Figure]:
     """Run every registered benchmark function (optionally only one backend's)."""
-    results: dict[str, Figure] = {}
+    results: dict[str, Figure] = dict(core_figures(backend, quick))
     for ep in sorted(entry_points(group=BENCH_GROUP), key=lambda e: e.name):
         try:
             fn = ep.load()
@@ -66,3 +66,81 @@ def collect(backend: str | None = None, quick: bool = False) -> dict[str, Figure
             continue
         results.update(fn(backend, quick))
     return dict(sorted(results.items()))
+
+
+def agent_update_figure(quick: bool = False, n_actions: int = 2, n_nodes: int = 600) -> Figure:
+    """``agent.update_us``: Eq. (4) over one 256-transition minibatch, full 4,000 memory."""
+    from labrl.agent import LinearQAgent, initial_weights
+    from labrl.replay import ReplayMemory
+
+    rng = np.random.default_rng(0)
+    memory = ReplayMemory(4000, n_nodes)
+    memory.v[:] = rng.random(memory.v.shape, dtype=np.float32)
+    memory.v_next[:] = rng.random(memory.v.shape, dtype=np.float32)
+    memory.action[:] = rng.integers(0, n_actions, memory.capacity)
+    memory.reward[:] = -(rng.random(memory.capacity) < 0.05)
+    memory.terminated[:] = memory.reward < 0
+    memory.size = memory.capacity
+    agent = LinearQAgent(initial_weights(rng, n_actions, n_nodes), 4e-4, 0.995, rng)
+    return time_per_call(
+        lambda: agent.learn(memory, 256), calls=200 if quick else 2000, repeats=3 if quick else 7
+    )
+
+
+def training_throughput(
+    overrides: list[str], quick: bool = False, steps_per_repeat: int | None = None
+) -> Figure:
+    """Environment steps per second of full training steps (encode, respond, act, step,
+    store, Eq. (4)), with the replay memory full, outside any run-directory I/O."""
+    from labrl.agent import LinearQAgent, epsilon_at, initial_weights
+    from labrl.backend import get_backend
+    from labrl.loop import Seeds, make_encoder, make_env, play_episode
+    from labrl.recipe import load_recipe
+    from labrl.replay import ReplayMemory
+
+    recipe = load_recipe(None, overrides)
+    seeds = Seeds(0)
+    env = make_env(recipe)
+    backend = get_backend(recipe.backend.kind).from_recipe(recipe, seeds.backend())
+    backend.open()
+    try:
+        encoder = make_encoder(recipe, env)
+        ag = recipe.agent
+        agent = LinearQAgent(
+            initial_weights(seeds.weights(), int(env.action_space.n), backend.n_nodes),
+            ag.alpha, ag.gamma, seeds.agent(),
+        )  # fmt: skip
+        memory = ReplayMemory(ag.memory, backend.n_nodes)
+        episode = 0
+
+        def play(min_steps: int) -> int:
+            nonlocal episode
+            done = 0
+            while done < min_steps:
+                eps = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
+                steps, _ = play_episode(
+                    env, encoder, backend, agent, eps, seeds.env_reset_seed(episode),
+                    memory, ag.batch, ag.batch,
+                )  # fmt: skip
+                done += steps
+                episode += 1
+            return done
+
+        play(ag.memory + 200)  # warm-up: compile, fill the memory
+        per = steps_per_repeat or (1000 if quick else 4000)
+        rates = []
+        for _ in range(2 if quick else 5):
+            t0 = time.perf_counter()
+            n = play(per)
+            rates.append(n / (time.perf_counter() - t0))
+        return figure(rates, "steps/s")
+    finally:
+        backend.close()
+        env.close()
+
+
+def core_figures(backend: str | None, quick: bool) -> dict[str, Figure]:
+    """The core's own figures (not tied to a backend)."""
+    if backend is not None:
+        return {}
+    return {"agent.update_us": agent_update_figure(quick)}

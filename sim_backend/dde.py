@@ -127,6 +127,24 @@ class DdeSettings(BaseModel):
         return v
 
 
+def _cholesky3(q: np.ndarray) -> np.ndarray:
+    """Lower-triangular L with L L^T = q for a 3x3 covariance that may be near singular.
+
+    (The step's y and step-mean noise are almost fully correlated with x's, so
+    np.linalg.cholesky can fail on rounding; negative pivots are taken as 0.)
+    """
+    n = q.shape[0]
+    chol = np.zeros_like(q)
+    for i in range(n):
+        for k in range(i + 1):
+            s = q[i, k] - chol[i, :k] @ chol[k, :k]
+            if i == k:
+                chol[i, i] = math.sqrt(max(s, 0.0))
+            elif chol[k, k] > 0:
+                chol[i, k] = s / chol[k, k]
+    return chol
+
+
 class _Reservoirs:
     """B reservoirs' dynamic state: x's ring buffer, its index, and y."""
 
@@ -193,31 +211,40 @@ class DdeBackend(ReservoirBackend):
 
     # -- the exact step ----------------------------------------------------
     def _coefficients(self) -> tuple[np.ndarray, float]:
-        """Step matrices of the band-pass for a first-order-hold forcing, and the noise's."""
+        """Exact step coefficients for a first-order-hold forcing, and the noise's.
+
+        Returns the ``coef`` vector of :func:`sim_backend.dde_kernels.advance`
+        and the stationary standard deviation of x from the noise alone.
+        """
         s = self.settings
         tl, th, dt = self.tau_l_ns, self.tau_h_ns, self.dt_ns
         a = np.array([[-(1 + tl / th) / tl, -1 / tl], [1 / th, 0.0]])
         bvec = np.array([1 / tl, 0.0])
-        # Augmented state (x, y, f, g) over the step in tau = t/dt: dz/dtau = dt (A z + b f),
-        # df/dtau = g, dg/dtau = 0, so f goes linearly from F0 to F0 + g = F1.
-        m = np.zeros((4, 4))
+        # Augmented state (x, y, q, f, g) over the step in tau = t / dt in [0, 1]:
+        # d(x, y)/dtau = dt (A (x, y) + b f), dq/dtau = x (q(1) = the step's mean
+        # of x), df/dtau = g, dg/dtau = 0, so f goes linearly from F0 to F0 + g = F1.
+        m = np.zeros((5, 5))
         m[:2, :2] = a * dt
-        m[:2, 2] = bvec * dt
-        m[2, 3] = 1.0
+        m[:2, 3] = bvec * dt
+        m[2, 0] = 1.0
+        m[3, 4] = 1.0
         e = linalg.expm(m)
-        phi, g0, g1 = e[:2, :2], e[:2, 2], e[:2, 3]
-        # Noise over one step: Q = D int_0^dt e^{As} b b^T e^{A^T s} ds (Van Loan).
+        phi, g0, g1 = e[:2, :2], e[:2, 3], e[:2, 4]
+        qrow = e[2, [0, 1, 3, 4]]
+        # Noise over one step for (x, y, q): Q = D int_0^dt e^{Cs} c c^T e^{C^T s} ds,
+        # C the generator of (x, y, q) in time (dq/dt = x / dt), by Van Loan's method.
         d = s.noise_strength
-        c = np.zeros((4, 4))
-        c[:2, :2] = -a * dt
-        c[:2, 2:] = d * np.outer(bvec, bvec) * dt
-        c[2:, 2:] = a.T * dt
-        ec = linalg.expm(c)
-        q = ec[2:, 2:].T @ ec[:2, 2:]
-        q = 0.5 * (q + q.T)
-        l00 = math.sqrt(max(q[0, 0], 0.0))
-        l10 = q[1, 0] / l00 if l00 > 0 else 0.0
-        l11 = math.sqrt(max(q[1, 1] - l10 * l10, 0.0))
+        gen = np.zeros((3, 3))
+        gen[:2, :2] = a
+        gen[2, 0] = 1 / dt
+        cvec = np.array([1 / tl, 0.0, 0.0])
+        vl = np.zeros((6, 6))
+        vl[:3, :3] = -gen * dt
+        vl[:3, 3:] = d * np.outer(cvec, cvec) * dt
+        vl[3:, 3:] = gen.T * dt
+        ev = linalg.expm(vl)
+        q = ev[3:, 3:].T @ ev[:3, 3:]
+        chol = _cholesky3(0.5 * (q + q.T))
         values = {
             "phi00": phi[0, 0],
             "phi01": phi[0, 1],
@@ -227,16 +254,23 @@ class DdeBackend(ReservoirBackend):
             "g0y": g0[1],
             "g1x": g1[0],
             "g1y": g1[1],
-            "l00": l00,
-            "l10": l10,
-            "l11": l11,
+            "q_x": qrow[0],
+            "q_y": qrow[1],
+            "q_f": qrow[2],
+            "q_g": qrow[3],
+            "l00": chol[0, 0],
+            "l10": chol[1, 0],
+            "l11": chol[1, 1],
+            "l20": chol[2, 0],
+            "l21": chol[2, 1],
+            "l22": chol[2, 2],
             "kappa": s.feedback_strength,
             "beta": s.gain,
             "frac": self.frac,
         }
         coef = np.array([values[k] for k in COEF_NAMES], dtype=np.float64)
-        # Stationary x variance of the noisy band-pass alone: A P + P A^T + D b b^T = 0.
-        p = linalg.solve_continuous_lyapunov(a, -d * np.outer(bvec, bvec)) if d > 0 else np.zeros((2, 2))
+        # Stationary covariance of the noisy band-pass alone: A P + P A^T + D b b^T = 0.
+        p = linalg.solve_continuous_lyapunov(a, -d * np.outer(bvec, bvec))
         return coef, math.sqrt(max(p[0, 0], 0.0))
 
     def _rest(self, n_res: int) -> _Reservoirs:
@@ -249,9 +283,9 @@ class DdeBackend(ReservoirBackend):
         phase = (math.pi / 4) * u + self.settings.phase_offset_rad
         n_res = u.shape[1]
         if self._noisy:
-            noise = self.rng.standard_normal((self.steps_per_input, 2, n_res))
+            noise = self.rng.standard_normal((self.steps_per_input, 3, n_res))
         else:
-            noise = np.empty((0, 2, n_res))
+            noise = np.empty((0, 3, n_res))
         out = np.empty((self.n_nodes, n_res))
         res.pos = advance(
             res.hist, res.pos, res.y, phase, self.spn, self.di, self._coef, noise, self.mean, out

@@ -1,20 +1,26 @@
 """Compiled kernels of the delay model, Eq. (5)-(6) (used by :mod:`sim_backend.dde`).
 
 One call advances B independent reservoirs by one input (N nodes x
-``samples_per_node`` steps) in lockstep: the outer loop runs over time, the
-inner loop over the B reservoirs, so B > 1 vectorises across reservoirs.
+``samples_per_node`` steps) in lockstep.
 
 Per step of length dt the band-pass (x, y) is advanced exactly for a forcing
 that is linear in time over the step (first-order hold between the forcing at
 the step's start and end)::
 
     z[n+1] = Phi z[n] + G0 F0 + G1 (F1 - F0) + w[n],   z = (x, y)
+    mean of x over the step = q . (x, y, F0, F1 - F0) + w_q[n]
 
 with ``F = beta cos^2(kappa x(t - tau) + phase)`` at both ends of the step.
 Both ends use the *delayed* x, which is already in the history because the
 delay is at least one step; the input phase is constant over the step because
-a node interval is a whole number of steps. ``w[n]`` is the exact integral of
-the white noise over the step, Gaussian with covariance ``L L^T``.
+a node interval is a whole number of steps. ``(w, w_q)`` is the exact
+integral of the white noise over the step, Gaussian with covariance
+``L L^T`` (L lower triangular, 3x3).
+
+Because the delay is at least one chunk of steps long, the forcing of a whole
+chunk is known before the chunk starts: it is computed in one vectorised pass
+(over the steps for B = 1, over the reservoirs for B > 1), then the
+recurrence runs over the chunk.
 
 The history of x is a ring buffer of ``di + 3`` samples per reservoir, where
 ``di = floor(delay / dt)``; x at a non-integer delay is interpolated linearly
@@ -62,9 +68,16 @@ COEF_NAMES = (
     "g0y",
     "g1x",
     "g1y",
+    "q_x",
+    "q_y",
+    "q_f",
+    "q_g",
     "l00",
     "l10",
     "l11",
+    "l20",
+    "l21",
+    "l22",
     "kappa",
     "beta",
     "frac",
@@ -124,16 +137,16 @@ def advance(
         spn: integration steps per node interval.
         di: whole steps in the delay, ``floor(tau / dt) >= 1``.
         coef: step coefficients, laid out as :data:`COEF_NAMES`.
-        noise: standard normals, shape ``(N * spn, 2, B)``, or ``(0, 2, B)``
+        noise: standard normals, shape ``(N * spn, 3, B)``, or ``(0, 3, B)``
             for no noise.
-        mean: node state = mean of x over the node (trapezoid over its
-            steps) if True, else x at the node's end.
+        mean: node state = mean of x over the node (exact for the step's
+            forcing) if True, else x at the node's end.
         out: node states, shape ``(N, B)``; written.
 
     Returns:
         The ring index of x after the input.
     """
-    kappa, beta, frac = coef[11], coef[12], coef[13]
+    kappa, beta, frac = coef[18], coef[19], coef[20]
     w_near = 1.0 - frac
     n_nodes, n_res = phase.shape
     n_steps = n_nodes * spn
@@ -143,6 +156,7 @@ def advance(
     chunk = min(di, n_steps, max(16, 4096 // n_res))
     xd_buf = np.empty((chunk + 2, n_res))  # x one delay (+1 step) back, oldest first
     f_end = np.empty((chunk, n_res))  # forcing at each step's end
+    p_step = np.empty(chunk if n_res == 1 else 0)  # input phase per step (B = 1)
     # Per-reservoir state in one array (x, y, F at the step's start, node sum),
     # so that pass 2's loop over reservoirs needs few alias checks to vectorise.
     st = np.empty((4, n_res))
@@ -164,8 +178,14 @@ def advance(
         # Pass 1: F at each step's end, vectorised over the steps (B = 1)
         # or over the reservoirs (B > 1).
         if n_res == 1:
-            _forcing1(xd_buf[:, 0], f_end[:, 0], phase[:, 0], c, node, j, spn, w_near, frac,
-                      kappa, beta)  # fmt: skip
+            i, s = node, j
+            for k in range(c):
+                p_step[k] = phase[i, 0]
+                s += 1
+                if s == spn:
+                    s = 0
+                    i += 1
+            _forcing1(xd_buf[:, 0], f_end[:, 0], p_step, c, w_near, frac, kappa, beta)
         else:
             _forcing(xd_buf, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta)
         # Pass 2: the exact band-pass step.
@@ -182,19 +202,10 @@ def advance(
 
 
 @njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _forcing1(xd, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta):  # fmt: skip
-    """Pass 1 for B = 1: F at each step's end, vectorised over a node's steps."""
-    k = 0
-    while k < c:
-        ph = phase[node]
-        seg = min(spn - j, c - k)
-        for m in range(k, k + seg):
-            f_end[m] = beta * cos2(kappa * (w_near * xd[m + 2] + frac * xd[m + 1]) + ph)
-        k += seg
-        j += seg
-        if j == spn:
-            j = 0
-            node += 1
+def _forcing1(xd, f_end, p_step, c, w_near, frac, kappa, beta):  # fmt: skip
+    """Pass 1 for B = 1: F at each step's end, vectorised over the steps."""
+    for k in range(c):
+        f_end[k] = beta * cos2(kappa * (w_near * xd[k + 2] + frac * xd[k + 1]) + p_step[k])
 
 
 @njit(cache=True, fastmath=_FASTMATH, inline="always")
@@ -217,8 +228,9 @@ def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noi
     """Pass 2 over one chunk of ``c`` steps, B reservoirs (vectorised over them)."""
     p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
     g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]
-    l00, l10, l11 = coef[8], coef[9], coef[10]
-    kappa, beta, frac = coef[11], coef[12], coef[13]
+    qx, qy, qf, qg = coef[8], coef[9], coef[10], coef[11]
+    l00, l10, l11, l20, l21, l22 = coef[12], coef[13], coef[14], coef[15], coef[16], coef[17]
+    kappa, beta, frac = coef[18], coef[19], coef[20]
     w_near = 1.0 - frac
     n_res = st.shape[1]
     size = hist.shape[0]
@@ -229,7 +241,7 @@ def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noi
             for b in range(n_res):
                 xd = w_near * xd_buf[k + 1, b] + frac * xd_buf[k, b]
                 st[2, b] = beta * cos2(kappa * xd + phase[node, b])
-                st[3, b] = 0.5 * st[0, b]
+                st[3, b] = 0.0
         pos_next = pos + 1
         if pos_next == size:
             pos_next = 0
@@ -240,15 +252,17 @@ def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noi
                 df = f_end[k, b] - f0
                 x = st[0, b]
                 yy = st[1, b]
+                e0 = noise[step, 0, b]
+                e1 = noise[step, 1, b]
                 # Terms that do not depend on x or y first: short dependency chain.
-                xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df)) + l00 * noise[step, 0, b]
-                yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
-                yn += l10 * noise[step, 0, b] + l11 * noise[step, 1, b]
+                xn = p00 * x + (p01 * yy + ((g0x * f0 + g1x * df) + l00 * e0))
+                yn = p11 * yy + (p10 * x + ((g0y * f0 + g1y * df) + (l10 * e0 + l11 * e1)))
+                xm = qx * x + (qy * yy + ((qf * f0 + qg * df) + (l20 * e0 + l21 * e1)))
                 hist[pos_next, b] = xn
                 st[0, b] = xn
                 st[1, b] = yn
                 st[2, b] = f_end[k, b]
-                st[3, b] += xn
+                st[3, b] += xm + l22 * noise[step, 2, b]
         else:
             for b in range(n_res):
                 f0 = st[2, b]
@@ -257,17 +271,18 @@ def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noi
                 yy = st[1, b]
                 xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df))
                 yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
+                xm = qx * x + (qy * yy + (qf * f0 + qg * df))
                 hist[pos_next, b] = xn
                 st[0, b] = xn
                 st[1, b] = yn
                 st[2, b] = f_end[k, b]
-                st[3, b] += xn
+                st[3, b] += xm
         pos = pos_next
         j += 1
         if j == spn:  # the node ends: its state
             if mean:
                 for b in range(n_res):
-                    out[node, b] = (st[3, b] - 0.5 * st[0, b]) * inv_spn
+                    out[node, b] = st[3, b] * inv_spn
             else:
                 for b in range(n_res):
                     out[node, b] = st[0, b]
@@ -281,8 +296,9 @@ def _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, no
     """:func:`_recur` for B = 1, with the state in registers (same arithmetic, same bits)."""
     p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
     g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]
-    l00, l10, l11 = coef[8], coef[9], coef[10]
-    kappa, beta, frac = coef[11], coef[12], coef[13]
+    qx, qy, qf, qg = coef[8], coef[9], coef[10], coef[11]
+    l00, l10, l11, l20, l21, l22 = coef[12], coef[13], coef[14], coef[15], coef[16], coef[17]
+    kappa, beta, frac = coef[18], coef[19], coef[20]
     w_near = 1.0 - frac
     size = hist.shape[0]
     noisy = noise.shape[0] > 0
@@ -292,28 +308,31 @@ def _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, no
         if j == 0:
             xd = w_near * xd_buf[k + 1, 0] + frac * xd_buf[k, 0]
             f0 = beta * cos2(kappa * xd + phase[node, 0])
-            a = 0.5 * x
+            a = 0.0
         pos_next = pos + 1
         if pos_next == size:
             pos_next = 0
         df = f_end[k, 0] - f0
         if noisy:
             step = done + k
-            xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df)) + l00 * noise[step, 0, 0]
-            yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
-            yn += l10 * noise[step, 0, 0] + l11 * noise[step, 1, 0]
+            e0 = noise[step, 0, 0]
+            e1 = noise[step, 1, 0]
+            xn = p00 * x + (p01 * yy + ((g0x * f0 + g1x * df) + l00 * e0))
+            yn = p11 * yy + (p10 * x + ((g0y * f0 + g1y * df) + (l10 * e0 + l11 * e1)))
+            xm = qx * x + (qy * yy + ((qf * f0 + qg * df) + (l20 * e0 + l21 * e1)))
+            a += xm + l22 * noise[step, 2, 0]
         else:
             xn = p00 * x + (p01 * yy + (g0x * f0 + g1x * df))
             yn = p11 * yy + (p10 * x + (g0y * f0 + g1y * df))
+            a += qx * x + (qy * yy + (qf * f0 + qg * df))
         x = xn
         yy = yn
         hist[pos_next, 0] = x
         f0 = f_end[k, 0]
-        a += x
         pos = pos_next
         j += 1
         if j == spn:
-            out[node, 0] = (a - 0.5 * x) * inv_spn if mean else x
+            out[node, 0] = a * inv_spn if mean else x
             j = 0
             node += 1
     st[0, 0], st[1, 0], st[2, 0], st[3, 0] = x, yy, f0, a

@@ -1,0 +1,178 @@
+"""``labrl bench`` figure ``emulator.step_ms``: one step round trip against the emulator.
+
+A plain-socket client (no pyvisa, so only the emulator and loopback TCP are
+timed) does what the ``awg-osc`` driver does per step: upload 6,000 float32
+samples (``WLISt:WAVeform:DATA``), arm the scope (``ACQuire:STATE ON``, poll
+``TRIGger:STATE?`` until READY: includes the 1 ms arming time), trigger the
+AWG, ``*OPC?``, download 12,000 one-byte samples (``CURVe?``).
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+
+from labrl.bench import Figure, figure
+
+N_AWG = 6000
+N_SCOPE = 12000
+
+
+class RawClient:
+    """Minimal newline-terminated SCPI client over a plain TCP socket."""
+
+    def __init__(self, resource: str, timeout_s: float = 5.0):
+        _, host, port, _ = resource.split("::")
+        self.sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = bytearray()
+
+    def write(self, msg: str | bytes) -> None:
+        """Send one program message (terminator added)."""
+        data = msg.encode() if isinstance(msg, str) else msg
+        self.sock.sendall(data + b"\n")
+
+    def _fill(self, n: int) -> None:
+        while len(self.buf) < n:
+            chunk = self.sock.recv(1 << 20)
+            if not chunk:
+                raise ConnectionError("instrument closed the connection")
+            self.buf += chunk
+
+    def read_line(self) -> str:
+        """One response line, terminator removed."""
+        while True:
+            i = self.buf.find(b"\n")
+            if i >= 0:
+                line = bytes(self.buf[:i])
+                del self.buf[: i + 1]
+                return line.decode("latin-1")
+            self._fill(len(self.buf) + 1)
+
+    def query(self, msg: str) -> str:
+        """Write then read one line."""
+        self.write(msg)
+        return self.read_line()
+
+    def query_block(self, msg: str) -> bytes:
+        """Write then read an IEEE 488.2 definite-length block (and its terminator)."""
+        self.write(msg)
+        self._fill(2)
+        if self.buf[0:1] != b"#":
+            raise ValueError(f"not a block: {bytes(self.buf[:20])!r}")
+        nd = int(self.buf[1:2])
+        self._fill(2 + nd)
+        length = int(self.buf[2 : 2 + nd])
+        end = 2 + nd + length
+        self._fill(end + 1)
+        data = bytes(self.buf[2 + nd : end])
+        del self.buf[: end + 1]
+        return data
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sock.close()
+
+
+def float_block(values: np.ndarray) -> bytes:
+    """float32 little-endian samples as an IEEE 488.2 block."""
+    payload = np.asarray(values, dtype="<f4").tobytes()
+    length = str(len(payload)).encode()
+    return b"#" + str(len(length)).encode() + length + payload
+
+
+def configure(awg: RawClient, scope: RawClient, n_awg: int = N_AWG, n_scope: int = N_SCOPE) -> None:
+    """The driver's configure-once sequence (HW_CONTRACT.md), marker 1 high for the first node."""
+    for cmd in (
+        "*CLS",
+        "CLOCk:SRATe 25e9",
+        f'WLISt:WAVeform:NEW "labrl_u",{n_awg}',
+        'SOURce1:CASSet:WAVeform "labrl_u"',
+        "SOURce1:VOLTage:AMPLitude 0.3",
+        "SOURce1:RMODe TRIGgered",
+        "SOURce1:TINPut ATRigger",
+        "OUTPut1:STATe ON",
+        "AWGControl:RUN",
+    ):
+        awg.write(cmd)
+    marker = np.zeros(n_awg, dtype=np.uint8)
+    marker[:10] = 0x40
+    length = str(n_awg).encode()
+    awg.write(
+        f'WLISt:WAVeform:MARKer:DATA "labrl_u",0,{n_awg},'.encode()
+        + b"#"
+        + str(len(length)).encode()
+        + length
+        + marker.tobytes()
+    )
+    for cmd in (
+        "*CLS",
+        "HEADer OFF",
+        "HORizontal:MODE MANual",
+        "HORizontal:MODE:SAMPLERate 50e9",
+        f"HORizontal:MODE:RECOrdlength {n_scope}",
+        "HORizontal:POSition 0",
+        "CH1:SCAle 0.03",
+        "CH1:OFFSet 0.14",
+        "TRIGger:A:EDGE:SOUrce CH2",
+        "TRIGger:A:EDGE:SLOpe RISe",
+        "TRIGger:A:LEVel:CH2 0.5",
+        "ACQuire:MODe SAMple",
+        "ACQuire:STOPAfter SEQuence",
+        "DATa:SOUrce CH1",
+        "DATa:ENCdg SRIbinary",
+        "WFMOutpre:BYT_Nr 1",
+        "DATa:STARt 1",
+        f"DATa:STOP {n_scope}",
+    ):
+        scope.write(cmd)
+    awg.query("*OPC?")
+    scope.query("*OPC?")
+
+
+def step(awg: RawClient, scope: RawClient, u: np.ndarray) -> bytes:
+    """One step: upload, arm, wait for READY, trigger, *OPC?, CURVe?; returns the codes."""
+    awg.write(f'WLISt:WAVeform:DATA "labrl_u",0,{u.shape[0]},'.encode() + float_block(u))
+    scope.write("ACQuire:STATE ON")
+    deadline = time.monotonic() + 5.0
+    while scope.query("TRIGger:STATE?") != "READY":
+        if time.monotonic() > deadline:
+            raise TimeoutError("scope did not become READY within 5 s")
+    awg.write("TRIGger:SEQuence:IMMediate ATRigger")
+    if scope.query("*OPC?") != "1":
+        raise RuntimeError("unexpected *OPC? answer")
+    return scope.query_block("CURVe?")
+
+
+def measure_step_ms(steps: int = 50, warmup: int = 5, seed: int = 0) -> list[float]:
+    """Round-trip times of ``steps`` steps against a fresh emulator, ms."""
+    from . import running_emulator
+
+    rng = np.random.default_rng(seed)
+    with running_emulator() as emu:
+        awg, scope = RawClient(emu.awg_resource), RawClient(emu.scope_resource)
+        try:
+            configure(awg, scope)
+            times = []
+            for i in range(warmup + steps):
+                u = rng.uniform(-1, 1, N_AWG).astype(np.float32)
+                t0 = time.perf_counter()
+                data = step(awg, scope, u)
+                if i >= warmup:
+                    times.append((time.perf_counter() - t0) * 1e3)
+                if len(data) != N_SCOPE:
+                    raise RuntimeError(f"CURVe? returned {len(data)} bytes")
+        finally:
+            awg.close()
+            scope.close()
+    return times
+
+
+def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
+    """``emulator.step_ms``: median/min/max of one step over loopback (target < 5 ms)."""
+    if backend is not None and backend not in ("emulator", "awg-osc"):
+        return {}
+    times = measure_step_ms(steps=20 if quick else 100)
+    return {"emulator.step_ms": figure(times, "ms")}
