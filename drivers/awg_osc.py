@@ -128,6 +128,9 @@ class ScopeSettings(_Section):
     capture_timeout_s: float = Field(
         1.0, gt=0, le=600, description="wait for *OPC? after trigger, s"
     )
+    poll_interval_s: float = Field(
+        2e-4, ge=0, le=1, description="pause between TRIGger:STATE? polls while arming, s"
+    )
 
 
 class Settings(_Section):
@@ -712,7 +715,7 @@ class AwgOscBackend(ReservoirBackend):
         t0 = time.perf_counter()
         awg.upload_waveform(s.awg.waveform, data, start=lay.data_start)
         t1 = time.perf_counter()
-        scope.arm(s.scope.arm_timeout_s)
+        scope.arm(s.scope.arm_timeout_s, s.scope.poll_interval_s)
         t2 = time.perf_counter()
         awg.trigger()
         t3 = time.perf_counter()

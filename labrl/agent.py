@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from labrl.replay import ReplayMemory
-from labrl.update_kernel import all_finite, mean_update, sequential_update
+from labrl.update_kernel import all_finite, mean_update, sequential_kernel
 
 
 def epsilon_at(episode: int, epsilon_min: float, decay: float) -> float:
@@ -50,6 +50,7 @@ class LinearQAgent:
         self.rng = rng
         self.update_rule = update
         self._scratch = np.zeros_like(self.weights)
+        self._sequential = sequential_kernel(self.n_actions)
 
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . v for every action."""
@@ -76,7 +77,7 @@ class LinearQAgent:
             self.gamma,
         )
         if self.update_rule == "sequential":
-            sequential_update(*args)
+            self._sequential(*args)
         else:
             mean_update(*args, self._scratch)
         return all_finite(self.weights)

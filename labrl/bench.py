@@ -78,8 +78,8 @@ def agent_update_figure(quick: bool = False, n_actions: int = 2, n_nodes: int = 
     memory.v[:] = rng.random(memory.v.shape, dtype=np.float32)
     memory.v_next[:] = rng.random(memory.v.shape, dtype=np.float32)
     memory.action[:] = rng.integers(0, n_actions, memory.capacity)
-    memory.reward[:] = -(rng.random(memory.capacity) < 0.05)
-    memory.terminated[:] = memory.reward < 0
+    memory.terminated[:] = rng.random(memory.capacity) < 0.05
+    memory.reward[:] = -memory.terminated.astype(np.float32)
     memory.size = memory.capacity
     agent = LinearQAgent(initial_weights(rng, n_actions, n_nodes), 4e-4, 0.995, rng)
     return time_per_call(

@@ -81,6 +81,95 @@ def sequential_update(
 
 
 @njit(cache=True, fastmath=True, nogil=True)
+def sequential_update_2(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> bool:
+    """``sequential_update`` for two actions (CartPole): the three dot products of a
+    sample in one pass over the nodes, then the rank-1 step."""
+    n = weights.shape[1]
+    w0 = weights[0]
+    w1 = weights[1]
+    alpha32 = np.float32(alpha)
+    gamma32 = np.float32(gamma)
+    for j in range(index.shape[0]):
+        k = index[j]
+        vk = v[k]
+        vn = v_next[k]
+        wa = weights[action[k]]
+        d0 = np.float32(0.0)
+        d1 = np.float32(0.0)
+        q = np.float32(0.0)
+        for i in range(n):
+            x = vn[i]
+            d0 += w0[i] * x
+            d1 += w1[i] * x
+            q += wa[i] * vk[i]
+        target = reward[k]
+        if not terminated[k]:
+            target += gamma32 * max(d0, d1)
+        step = alpha32 * (target - q)
+        for i in range(n):
+            wa[i] += step * vk[i]
+    return True
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def sequential_update_3(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> bool:
+    """``sequential_update`` for three actions (MountainCar, Acrobot), fused as for two."""
+    n = weights.shape[1]
+    w0 = weights[0]
+    w1 = weights[1]
+    w2 = weights[2]
+    alpha32 = np.float32(alpha)
+    gamma32 = np.float32(gamma)
+    for j in range(index.shape[0]):
+        k = index[j]
+        vk = v[k]
+        vn = v_next[k]
+        wa = weights[action[k]]
+        d0 = np.float32(0.0)
+        d1 = np.float32(0.0)
+        d2 = np.float32(0.0)
+        q = np.float32(0.0)
+        for i in range(n):
+            x = vn[i]
+            d0 += w0[i] * x
+            d1 += w1[i] * x
+            d2 += w2[i] * x
+            q += wa[i] * vk[i]
+        target = reward[k]
+        if not terminated[k]:
+            target += gamma32 * max(d0, max(d1, d2))
+        step = alpha32 * (target - q)
+        for i in range(n):
+            wa[i] += step * vk[i]
+    return True
+
+
+def sequential_kernel(n_actions: int):
+    """The fastest exact ``sequential_update`` variant for ``n_actions``."""
+    return {2: sequential_update_2, 3: sequential_update_3}.get(n_actions, sequential_update)
+
+
+@njit(cache=True, fastmath=True, nogil=True)
 def mean_update(
     weights: np.ndarray,
     v: np.ndarray,

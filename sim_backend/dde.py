@@ -2,8 +2,9 @@
 
 The model (Kanno & Uchida 2022, Methods, Table 2)::
 
-    tau_L dx/dt = -(1 + tau_L/tau_H) x - y + beta cos^2[kappa x(t - tau) + (pi/4) u(t) + phi0] + xi(t)
-    tau_H dy/dt = x
+    tau_L dx/dt = -(1 + tau_L/tau_H) x - y
+                  + beta cos^2[kappa x(t - tau) + (pi/4) u(t) + phi0] + xi(t)      (5)
+    tau_H dy/dt = x                                                              (6)
 
 with (2 pi tau_L)^-1 = 12.5 GHz, (2 pi tau_H)^-1 = 0.625 MHz, tau = 239.6 ns
 (= T_m - theta), beta = 1, kappa = 0.9, phi0 = -pi/4, and white Gaussian
@@ -42,8 +43,8 @@ Example:
     >>> recipe = validate_recipe({"backend": {"kind": "dde"}})
     >>> be = DdeBackend.from_recipe(recipe, np.random.default_rng(0))
     >>> v = be.respond(np.zeros(600))
-    >>> v.shape, float(abs(v).max())
-    ((600,), 0.0)
+    >>> v.shape, bool(abs(v).max() < 1e-12)  # rest is the u = 0 fixed point
+    ((600,), True)
 """
 
 from __future__ import annotations
@@ -66,7 +67,10 @@ class DdeSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     lowpass_hz: float = Field(
-        12.5e9, gt=0, le=1e15, description="(2 pi tau_L)^-1, low-pass cutoff, Hz (Table 2: 12.5 GHz)"
+        12.5e9,
+        gt=0,
+        le=1e15,
+        description="(2 pi tau_L)^-1, low-pass cutoff, Hz (Table 2: 12.5 GHz)",
     )
     highpass_hz: float = Field(
         0.625e6, gt=0, description="(2 pi tau_H)^-1, high-pass cutoff, Hz (Table 2: 0.625 MHz)"
@@ -75,7 +79,9 @@ class DdeSettings(BaseModel):
         8, ge=1, le=4096, description="integration steps per node interval theta"
     )
     delay_ns: float = Field(
-        239.6, gt=0, description="feedback delay tau, ns; at most T_m = N theta (Table 2: T_m - theta)"
+        239.6,
+        gt=0,
+        description="feedback delay tau, ns; at most T_m = N theta (Table 2: T_m - theta)",
     )
     feedback_strength: float = Field(
         0.9, ge=-100, le=100, description="kappa, dimensionless (Table 2: 0.9; oscillates above ~1)"
@@ -88,10 +94,13 @@ class DdeSettings(BaseModel):
         0.0,
         ge=0,
         le=1e3,
-        description="D of <xi(t) xi(t')> = D delta(t - t'), ns (x's noise std is about sqrt(D / 2 tau_L))",
+        description=(
+            "D of <xi(t) xi(t')> = D delta(t - t'), ns; x's noise std is about sqrt(D / 2 tau_L)"
+        ),
     )
-    node_sampling: Literal["mean", "end"] = Field(
-        "mean", description="node state: mean of x over the node interval, or x at its end"
+    node_sampling: Literal["end", "mean"] = Field(
+        "end",
+        description="node state: x at the end of each node interval, or its mean over the interval",
     )
     reset_mode: Literal["keep", "rest"] = Field(
         "keep", description="at reset(): keep running (fibre loop) or restart from rest"
@@ -117,12 +126,13 @@ class DdeSettings(BaseModel):
         step = reservoir.node_interval_ns / spn
         if v > t_m * (1 + 1e-12):
             raise ValueError(
-                f"delay_ns must be at most T_m = nodes x node_interval_ns = {t_m:g} ns, got {v:g} ns"
+                "delay_ns must be at most T_m = nodes x node_interval_ns"
+                f" = {t_m:g} ns, got {v:g} ns"
             )
         if v < step * (1 - 1e-12):
             raise ValueError(
-                "delay_ns must be at least one integration step, node_interval_ns / samples_per_node"
-                f" = {step:g} ns, got {v:g} ns"
+                "delay_ns must be at least one integration step,"
+                f" node_interval_ns / samples_per_node = {step:g} ns, got {v:g} ns"
             )
         return v
 
@@ -183,9 +193,7 @@ class DdeBackend(ReservoirBackend):
         super().__init__(recipe, settings, rng)
         res = recipe.reservoir
         try:  # Settings built without the recipe's context: check them against it now.
-            settings = DdeSettings.model_validate(
-                settings.model_dump(), context={"reservoir": res}
-            )
+            settings = DdeSettings.model_validate(settings.model_dump(), context={"reservoir": res})
         except ValidationError as exc:
             err = exc.errors()[0]
             key = "backend.dde." + ".".join(str(p) for p in err["loc"])
@@ -296,7 +304,9 @@ class DdeBackend(ReservoirBackend):
         u = np.asarray(u, dtype=np.float64)
         if u.ndim != ndim or u.shape[-1] != self.n_nodes:
             want = "(N,)" if ndim == 1 else "(B, N)"
-            raise InputError(f"dde: input must have shape {want} with N = {self.n_nodes}, got {u.shape}")
+            raise InputError(
+                f"dde: input must have shape {want} with N = {self.n_nodes}, got {u.shape}"
+            )
         return u
 
     # -- ReservoirBackend ----------------------------------------------------

@@ -50,9 +50,10 @@ _C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8 = (
     4.710075779937336e-14,
 )
 _INV_PI = 1.0 / math.pi
-# pi split in two so that a - k pi is exact for the small k met here (Cody-Waite).
-_PI_A = 3.141592653589793116
-_PI_B = 1.2246467991473532e-16
+# pi split in two (Cody-Waite): _PI_A has 33 significant bits, so k * _PI_A is
+# exact for |k| < 2**20 and a - k pi keeps full precision for any |a| < 3e6.
+_PI_A = 3.1415926534682512
+_PI_B = 1.2154201013012384e-10
 
 # Fused multiply-add only: no reassociation, so the range reduction and the
 # order of the step's sums stay as written (and B = 1 and B > 1 agree bit for bit).
@@ -190,11 +191,13 @@ def advance(
             _forcing(xd_buf, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta)
         # Pass 2: the exact band-pass step.
         if n_res == 1:
-            pos, node, j = _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn,
-                                   coef, noise, mean, out)  # fmt: skip
+            pos, node, j = _recur1(
+                hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out
+            )
         else:
-            pos, node, j = _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn,
-                                  coef, noise, mean, out)  # fmt: skip
+            pos, node, j = _recur(
+                hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out
+            )
         done += c
     for b in range(n_res):
         y[b] = st[1, b]
@@ -202,14 +205,14 @@ def advance(
 
 
 @njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _forcing1(xd, f_end, p_step, c, w_near, frac, kappa, beta):  # fmt: skip
+def _forcing1(xd, f_end, p_step, c, w_near, frac, kappa, beta):
     """Pass 1 for B = 1: F at each step's end, vectorised over the steps."""
     for k in range(c):
         f_end[k] = beta * cos2(kappa * (w_near * xd[k + 2] + frac * xd[k + 1]) + p_step[k])
 
 
 @njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _forcing(xd, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta):  # fmt: skip
+def _forcing(xd, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta):
     """Pass 1 for B > 1: F at each step's end, vectorised over the reservoirs."""
     n_res = phase.shape[1]
     for k in range(c):
@@ -224,7 +227,7 @@ def _forcing(xd, f_end, phase, c, node, j, spn, w_near, frac, kappa, beta):  # f
 
 
 @njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out):  # fmt: skip
+def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out):
     """Pass 2 over one chunk of ``c`` steps, B reservoirs (vectorised over them)."""
     p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
     g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]
@@ -292,7 +295,7 @@ def _recur(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noi
 
 
 @njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out):  # fmt: skip
+def _recur1(hist, pos, st, xd_buf, f_end, phase, c, done, node, j, spn, coef, noise, mean, out):
     """:func:`_recur` for B = 1, with the state in registers (same arithmetic, same bits)."""
     p00, p01, p10, p11 = coef[0], coef[1], coef[2], coef[3]
     g0x, g0y, g1x, g1y = coef[4], coef[5], coef[6], coef[7]

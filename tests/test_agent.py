@@ -11,6 +11,7 @@ from labrl.update_kernel import (
     all_finite,
     mean_update,
     reference_sequential_update,
+    sequential_kernel,
     sequential_update,
 )
 
@@ -40,7 +41,7 @@ def test_initial_weights_in_range():
     assert w.min() >= -0.1 and w.max() <= 0.1 and w.std() > 0.05
 
 
-@pytest.mark.parametrize("n_actions", [2, 3])
+@pytest.mark.parametrize("n_actions", [2, 3, 4])
 def test_compiled_sequential_update_equals_plain_sequential(n_actions):
     rng = np.random.default_rng(1)
     m = memory_with(rng, n_actions=n_actions)
@@ -48,10 +49,11 @@ def test_compiled_sequential_update_equals_plain_sequential(n_actions):
     idx = rng.integers(0, m.size, 256)
     args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
     ref = reference_sequential_update(w, *args)
-    got = w.copy()
-    assert sequential_update(got, *args)
-    assert np.abs(got - w).max() > 1e-3  # it did move
-    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
+    for kernel in {sequential_update, sequential_kernel(n_actions)}:
+        got = w.copy()
+        kernel(got, *args)
+        assert np.abs(got - w).max() > 1e-3  # it did move
+        np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
 
 
 def test_sequential_differs_from_one_averaged_step():

@@ -56,7 +56,9 @@ def register(app: typer.Typer) -> None:
         try:
             emu = start_emulator(config)
         except OSError as e:
-            raise InputError(f"cannot listen on {host} (ports {awg_port}, {scope_port}): {e}") from e
+            raise InputError(
+                f"cannot listen on {host} (ports {awg_port}, {scope_port}): {e}"
+            ) from e
         stop = threading.Event()
 
         def _on_signal(signum, frame):  # noqa: ARG001 - signal handler signature

@@ -306,7 +306,9 @@ class ScopeInstrument(ScpiInstrument):
         if self.encoding == "ASCii":
             return ",".join(map(str, values.tolist()))
         if self.byt_nr == 1:
-            data = (values + 128).astype(np.uint8) if self.bn_fmt == "RP" else values.astype(np.int8)
+            data = (
+                (values + 128).astype(np.uint8) if self.bn_fmt == "RP" else values.astype(np.int8)
+            )
         else:
             order = ">" if self.byte_order == "MSB" else "<"
             if self.bn_fmt == "RP":
@@ -586,10 +588,7 @@ class ScopeInstrument(ScpiInstrument):
         r.expect(1)
         p = r.params[0]
         text = p.value.upper() if p.kind == "text" else ""
-        if text in ("RUN", "STOP"):
-            on = text == "RUN"
-        else:
-            on = r.boolean(0)
+        on = text == "RUN" if text in ("RUN", "STOP") else r.boolean(0)
         if on and not self.running:
             self.running = True
             self.acq_events = []

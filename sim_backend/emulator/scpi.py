@@ -189,6 +189,7 @@ class Unit:
     error: ScpiError | None = None
 
 
+_NONDECIMAL = re.compile(r"^#(?:[Hh][0-9A-Fa-f]+|[Qq][0-7]+|[Bb][01]+)$")
 _HEADER = re.compile(rb"[:*]?[A-Za-z_][A-Za-z0-9_]*(?::[A-Za-z_][A-Za-z0-9_]*)*\??")
 _WS = b" \t\r"
 
@@ -299,11 +300,14 @@ def _lex_params(msg: bytes, i: int, out: list[Param]) -> int:
                 raise ScpiError(-161, f"block shorter than its header ({length} bytes)")
             out.append(Param("block", msg[start : start + length]))
             i = start + length
-        elif c == 0x23:
+        elif c == 0x23:  # '#H1F', '#Q17', '#B101' numbers; anything else is a broken block
             j = i + 1
             while j < n and msg[j] not in b",;" and msg[j] not in _WS:
                 j += 1
-            out.append(Param("text", msg[i:j].decode("latin-1")))
+            text = msg[i:j].decode("latin-1")
+            if not _NONDECIMAL.match(text):
+                raise ScpiError(-161, f"malformed block header {text[:12]!r}")
+            out.append(Param("text", text))
             i = j
         elif c in b",;":
             raise ScpiError(-109, "empty parameter")
@@ -382,7 +386,7 @@ def match_choice(text: str, choices: list[str]) -> str:
     t = text.upper()
     for c in choices:
         s, long = mnemonic_forms(c)
-        if t == s or t == long:
+        if t in (s, long):
             return c
     raise ScpiError(-224, f"{text!r} is not one of {', '.join(choices)}")
 
@@ -465,7 +469,9 @@ class Request:
         x = parse_number(t, unit)
         if not math.isfinite(x) or x < lo or x > hi:
             label = what or self.header
-            raise ScpiError(-222, f"{label} {t} outside [{lo:g}, {hi:g}]{' ' + unit if unit else ''}")
+            raise ScpiError(
+                -222, f"{label} {t} outside [{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+            )
         return x
 
     def integer(self, i: int, lo: int, hi: int, what: str = "") -> int:
@@ -775,7 +781,9 @@ class ScpiInstrument:
             parts.append(self._format(result, long_header, cmd, tokens))
         return text, new_path
 
-    def _format(self, result: Any, long_header: str, cmd: Command, tokens: tuple[str, ...]) -> bytes:
+    def _format(
+        self, result: Any, long_header: str, cmd: Command, tokens: tuple[str, ...]
+    ) -> bytes:
         if isinstance(result, Raw) or long_header.startswith("*") or not self.header_on:
             return result if isinstance(result, bytes) else str(result).encode("latin-1")
         head = ":" + (long_header if self.verbose else _short_header(cmd, tokens))

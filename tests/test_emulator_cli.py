@@ -1,0 +1,90 @@
+"""``labrl emulate``: prints the resources and a recipe snippet, serves, stops on Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import re
+import selectors
+import signal
+import subprocess
+import sys
+import time
+
+import typer
+from typer.testing import CliRunner
+
+from sim_backend.emulator.benchmark import RawClient
+from sim_backend.emulator.cli import recipe_snippet, register
+
+# a stand-alone app with the command registered, as labrl/cli.py does through the entry point
+APP = (
+    "import typer\n"
+    "from sim_backend.emulator.cli import register\n"
+    "app = typer.Typer()\n"
+    "@app.callback()\n"
+    "def main():\n"
+    "    pass\n"
+    "register(app)\n"
+    "app()\n"
+)
+
+
+def _read_until(proc, pattern, timeout_s):
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    text = ""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not sel.select(timeout=0.1):
+            continue
+        chunk = os.read(proc.stdout.fileno(), 4096).decode()
+        if not chunk:
+            break
+        text += chunk
+        if re.search(pattern, text, re.S):
+            return text
+    raise AssertionError(f"no {pattern!r} in output within {timeout_s} s: {text!r}")
+
+
+def test_emulate_prints_resources_serves_and_stops_on_sigint():
+    proc = subprocess.Popen(
+        [sys.executable, "-c", APP, "emulate", "--host", "127.0.0.1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        out = _read_until(proc, r"scope\.resource=\S+", timeout_s=20)
+        awg = re.search(r"AWG70002A:\s+(TCPIP0::127\.0\.0\.1::\d+::SOCKET)", out).group(1)
+        scope = re.search(r"DPO72304SX:\s+(TCPIP0::127\.0\.0\.1::\d+::SOCKET)", out).group(1)
+        assert f'awg: {{resource: "{awg}"}}' in out and f'scope: {{resource: "{scope}"}}' in out
+        for res, model in ((awg, "AWG70002A"), (scope, "DPO72304SX")):
+            c = RawClient(res)
+            assert c.query("*IDN?").split(",")[1] == model
+            c.close()
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=10)
+        assert rc == 0
+        assert "stopped" in proc.stderr.read().decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_emulate_rejects_bad_port():
+    app = typer.Typer()
+
+    @app.callback()
+    def main() -> None:
+        pass
+
+    register(app)
+    result = CliRunner().invoke(app, ["emulate", "--awg-port", "70000"])
+    assert result.exit_code == 2
+
+
+def test_recipe_snippet_names_both_resources():
+    text = recipe_snippet("TCPIP0::127.0.0.1::1::SOCKET", "TCPIP0::127.0.0.1::2::SOCKET")
+    assert "kind: awg-osc" in text
+    assert "backend.awg_osc.awg.resource=TCPIP0::127.0.0.1::1::SOCKET" in text
+    assert "backend.awg_osc.scope.resource=TCPIP0::127.0.0.1::2::SOCKET" in text
