@@ -266,15 +266,24 @@ class AWG70002A(ScpiInstrument):
             raise ScpiError(self.name, errors, context)
 
     def safe_shutdown(self) -> None:
-        """Outputs off, then stop; each step is tried even if an earlier one fails.
+        """Outputs off, then stop, then read back that both outputs are off.
 
-        Raises the first failure after trying all steps.
+        Each step is tried even if an earlier one fails; the first failure is
+        raised after trying all. The read-back is a query, so when this
+        returns the instrument has executed the commands (writes alone are
+        not acknowledged).
         """
         first: Exception | None = None
+
+        def confirm() -> None:
+            if self.ch1.output_enabled or self.ch2.output_enabled:
+                raise InstrumentError(f"{self.name}: an output is still on after OUTPut OFF")
+
         for what, fn in (
             ("output 1 off", lambda: setattr(self.ch1, "output_enabled", False)),
             ("output 2 off", lambda: setattr(self.ch2, "output_enabled", False)),
             ("stop", self.stop),
+            ("read-back", confirm),
         ):
             try:
                 fn()

@@ -91,7 +91,7 @@ def fit_transfer(
 def measure_staircase(
     backend: AwgOscBackend, levels: int, repeats: int
 ) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """Play the staircase ``repeats`` times; return (levels, mean volts per level, preamble starts)."""
+    """Play the staircase ``repeats`` times; return (levels, mean volts per level, starts)."""
     lay = backend.layout
     hold = lay.data_len // levels
     s_levels = np.linspace(-1.0, 1.0, levels)
@@ -176,7 +176,9 @@ def run_calibration(
         backend.close()
     cal.save(out)
     drift = bias_drift_rad(phi)
-    echo(f"delay:  preamble at scope sample {cal.delay_samples} (starts seen {sorted(set(starts))})")
+    echo(
+        f"delay:  preamble at scope sample {cal.delay_samples} (starts seen {sorted(set(starts))})"
+    )
     echo(
         f"MZM:    V_pi {v_pi:.3f} V (gain {settings.amplifier_gain_db:g} dB assumed), "
         f"bias {phi:+.3f} rad (quadrature {QUADRATURE_RAD:+.3f}, off by {drift:+.3f})"

@@ -123,7 +123,7 @@ class StrictRange:
             raise ValueError(f"{name}: {value!r} is not a number (expected {bounds})")
         x = float(value)
         if not math.isfinite(x) or not (self.low <= x <= self.high):
-            raise ValueError(f"{name}: {value!r}{unit} is out of range {bounds}")
+            raise ValueError(f"{name}: {_fmt(x)}{unit} is out of range {bounds}")
         if self.integer:
             if x != int(x):
                 raise ValueError(f"{name}: {value!r} is not an integer (expected {bounds})")

@@ -137,6 +137,60 @@ class ReservoirBackend(abc.ABC):
         """
         return {}
 
+    @classmethod
+    def lockstep(cls, recipe: Recipe, rngs: list[np.random.Generator]) -> LockstepReservoirs:
+        """B reservoirs of one recipe, one per trial (``rngs[i]`` is trial i's backend RNG).
+
+        Row i must give exactly what ``from_recipe(recipe, rngs[i])`` gives for the
+        same inputs. The default runs B instances one after another; simulated
+        backends override it with one vectorised call per step.
+        """
+        return LockstepReservoirs([cls(recipe, recipe.backend_settings(cls.name), g) for g in rngs])
+
+
+class LockstepReservoirs:
+    """B independent reservoirs advanced together (``labrl.lockstep.train_many``).
+
+    Each global step every unfinished trial presents one input; finished
+    trials are left out of ``rows``.
+    """
+
+    def __init__(self, members: list[ReservoirBackend]):
+        self.members = members
+        self.n_nodes = members[0].n_nodes
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def open(self) -> None:
+        for m in self.members:
+            m.open()
+
+    def close(self) -> None:
+        errors = []
+        for m in self.members:  # close every member even if one fails
+            try:
+                m.close()
+            except Exception as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
+
+    def reset_rows(self, rows: np.ndarray) -> None:
+        """Episode start for trials ``rows``."""
+        for i in rows:
+            self.members[i].reset()
+
+    def respond_rows(self, U: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Node states (len(rows), N) float32 for inputs U (len(rows), N) of trials ``rows``."""
+        out = np.empty((len(rows), self.n_nodes), dtype=np.float32)
+        for j, i in enumerate(rows):
+            out[j] = self.members[i].respond(U[j])
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return self.members[0].describe()
+
 
 _registered: dict[str, type[ReservoirBackend]] = {}
 

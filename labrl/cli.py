@@ -97,7 +97,7 @@ class EpisodeProgress:
         self.progress = Progress(
             TextColumn("[bold]episode"),
             MofNCompleteColumn(),
-            BarColumn(),
+            BarColumn(bar_width=12),
             TextColumn("{task.fields[stats]}"),
             TimeElapsedColumn(),
             console=err_console,
@@ -121,8 +121,8 @@ class EpisodeProgress:
             self.steps0 = int(row["total_steps"]) - int(row["steps"])
         rate = (int(row["total_steps"]) - self.steps0) / max(time.perf_counter() - self.t0, 1e-9)
         stats = (
-            f"return {float(row['return']):7.1f}  avg100 {ma100_last(self.returns):7.1f}  "
-            f"eps {float(row['epsilon']):.3f}  {rate:,.0f} steps/s"
+            f"return {float(row['return']):6.1f} avg100 {ma100_last(self.returns):6.1f} "
+            f"eps {float(row['epsilon']):.3f} {rate:,.0f} steps/s"
         )
         self.progress.update(self.task, completed=int(row["episode"]), stats=stats)
 

@@ -159,6 +159,46 @@ def play_episode(
         v = v_next
 
 
+# -- records ----------------------------------------------------------------------
+def episode_row(
+    episode: int,
+    score: float,
+    steps: int,
+    epsilon: float,
+    train_return: float,
+    wall_s: float,
+    total_steps: int,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
+    """One episodes.csv row; ``episode`` counted from 0 here, written from 1."""
+    values = [episode + 1, score, steps, round(epsilon, 6), train_return, round(wall_s, 6),
+              total_steps]  # fmt: skip
+    return {**dict(zip(EPISODE_COLUMNS, values, strict=True)), **extra}
+
+
+def save_resume_state(
+    run_dir: RunDirectory,
+    episodes_done: int,
+    total_steps: int,
+    agent: LinearQAgent,
+    memory: ReplayMemory,
+    backend_state: dict[str, Any],
+    encoder: InputEncoder,
+) -> None:
+    """Everything ``--resume`` needs, written atomically (state/latest.pkl)."""
+    run_dir.save_state(
+        {
+            "episode": episodes_done,
+            "total_steps": total_steps,
+            "weights": agent.weights,
+            "agent_rng": agent.rng.bit_generator.state,
+            "memory": memory.state(),
+            "backend": backend_state,
+            "mask": encoder.mask,
+        }
+    )
+
+
 # -- training ---------------------------------------------------------------------
 def train(
     recipe: Recipe,
@@ -216,22 +256,10 @@ def train(
                 learn_start,
             )
             total_steps += steps
-            row = dict(
-                zip(
-                    EPISODE_COLUMNS,
-                    [
-                        episode + 1,
-                        score(steps, reward_sum),
-                        steps,
-                        round(epsilon, 6),
-                        reward_sum,
-                        round(time.perf_counter() - t0, 6),
-                        total_steps,
-                    ],
-                    strict=True,
-                )
-            )
-            row.update(backend.episode_stats())
+            row = episode_row(
+                episode, score(steps, reward_sum), steps, epsilon, reward_sum,
+                time.perf_counter() - t0, total_steps, backend.episode_stats(),
+            )  # fmt: skip
             # Record, then checkpoint, then state: rows past the saved state are
             # dropped on resume and re-played, bit for bit on a simulated backend.
             run_dir.append_episode(row)
@@ -239,16 +267,8 @@ def train(
                 run_dir.save_checkpoint(episode + 1, agent.weights)
             now = time.monotonic()
             if now - last_save >= run.state_interval_s or episode + 1 == run.episodes:
-                run_dir.save_state(
-                    {
-                        "episode": episode + 1,
-                        "total_steps": total_steps,
-                        "weights": agent.weights,
-                        "agent_rng": agent.rng.bit_generator.state,
-                        "memory": memory.state(),
-                        "backend": backend.get_state(),
-                        "mask": encoder.mask,
-                    }
+                save_resume_state(
+                    run_dir, episode + 1, total_steps, agent, memory, backend.get_state(), encoder
                 )
                 last_save = now
             if on_episode is not None:
@@ -288,22 +308,10 @@ def evaluate(
                 env, encoder, backend, agent, eps, seeds.env_reset_seed(episode)
             )
             total_steps += steps
-            row = dict(
-                zip(
-                    EPISODE_COLUMNS,
-                    [
-                        episode + 1,
-                        score(steps, reward_sum),
-                        steps,
-                        eps,
-                        reward_sum,
-                        round(time.perf_counter() - t0, 6),
-                        total_steps,
-                    ],
-                    strict=True,
-                )
-            )
-            row.update(backend.episode_stats())
+            row = episode_row(
+                episode, score(steps, reward_sum), steps, eps, reward_sum,
+                time.perf_counter() - t0, total_steps, backend.episode_stats(),
+            )  # fmt: skip
             run_dir.append_episode(row)
             if on_episode is not None:
                 on_episode(row)

@@ -19,13 +19,15 @@ class ReplayMemory:
         n_nodes: length of a node vector, N.
     """
 
-    def __init__(self, capacity: int, n_nodes: int):
+    def __init__(self, capacity: int, n_nodes: int, bank: ReplayBank | None = None, row: int = 0):
         self.capacity = capacity
-        self.v = np.zeros((capacity, n_nodes), dtype=np.float32)
-        self.v_next = np.zeros((capacity, n_nodes), dtype=np.float32)
-        self.action = np.zeros(capacity, dtype=np.int64)
-        self.reward = np.zeros(capacity, dtype=np.float32)
-        self.terminated = np.zeros(capacity, dtype=np.bool_)
+        if bank is None:
+            bank = ReplayBank(1, capacity, n_nodes)
+        self.v = bank.v[row]
+        self.v_next = bank.v_next[row]
+        self.action = bank.action[row]
+        self.reward = bank.reward[row]
+        self.terminated = bank.terminated[row]
         self.size = 0
         self.cursor = 0
 
@@ -69,3 +71,24 @@ class ReplayMemory:
         for key in ("v", "v_next", "action", "reward", "terminated"):
             getattr(self, key)[:n] = state[key]
         self.size, self.cursor = n, int(state["cursor"])
+
+
+class ReplayBank:
+    """Stacked storage for the memories of several lockstep trials: (T, capacity, N).
+
+    ``ReplayMemory(capacity, n, bank, row)`` is trial ``row``'s view, so one
+    compiled call can update every trial from its own memory.
+    """
+
+    def __init__(self, n_trials: int, capacity: int, n_nodes: int):
+        shape = (n_trials, capacity)
+        self.v = np.zeros((*shape, n_nodes), dtype=np.float32)
+        self.v_next = np.zeros((*shape, n_nodes), dtype=np.float32)
+        self.action = np.zeros(shape, dtype=np.int64)
+        self.reward = np.zeros(shape, dtype=np.float32)
+        self.terminated = np.zeros(shape, dtype=np.bool_)
+
+    def memories(self) -> list[ReplayMemory]:
+        """One ReplayMemory view per trial."""
+        n_trials, capacity, n_nodes = self.v.shape
+        return [ReplayMemory(capacity, n_nodes, self, i) for i in range(n_trials)]

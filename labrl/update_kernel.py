@@ -233,3 +233,42 @@ def reference_sequential_update(
         a = int(action[k])
         w[a] += alpha * (target - w[a] @ v[k].astype(np.float64)) * v[k]
     return w
+
+
+@njit(cache=True, nogil=True)
+def sequential_update_many(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    learners: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> None:
+    """Eq. (4) for several trials in one call (lockstep trials, ``labrl.lockstep``).
+
+    ``weights`` (T, A, N), memories (T, M, N) / (T, M), ``index`` (T, batch);
+    only the trials listed in ``learners`` update. Each trial runs the same
+    compiled kernel as a single trial does, so results are identical.
+    """
+    n_actions = weights.shape[1]
+    for j in range(learners.shape[0]):
+        t = learners[j]
+        if n_actions == 2:
+            sequential_update_2(
+                weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
+                alpha, gamma,
+            )  # fmt: skip
+        elif n_actions == 3:
+            sequential_update_3(
+                weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
+                alpha, gamma,
+            )  # fmt: skip
+        else:
+            sequential_update(
+                weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
+                alpha, gamma,
+            )  # fmt: skip

@@ -13,15 +13,19 @@ open (default 0). The input u(t) is Eq. (2): node i's masked value u_i held
 for one node interval theta.
 
 Integration. A node interval is split into ``samples_per_node`` steps. Over
-each step the linear band-pass is advanced exactly (2x2 matrix exponential)
-for a forcing that varies linearly between its values at the step's ends;
-those values need x one delay earlier, which is already known because the
-delay is at least one step. The noise is integrated exactly too (its
-covariance over a step, Van Loan's method), so its effect does not depend on
-the step size. The remaining error is the first-order hold of the delayed
-forcing, second order in the step; at 8 samples per node the node states
-differ from a 64-sample run by about 1e-3 (tests/test_dde.py states the
-tolerance). The loop over steps is compiled (:mod:`sim_backend.dde_kernels`).
+each step the linear band-pass is advanced exactly (matrix exponential) for a
+forcing that varies linearly between its values at the step's ends; those
+values need x one delay earlier, which is already known because the delay is
+at least one step. The node mean is the exact integral of x over its steps.
+The noise is integrated exactly too (its covariance over a step, Van Loan's
+method), so its effect does not depend on the step size. What remains is the
+first-order hold of the delayed forcing, second order in the step: where the
+delayed x jumps (within tau_L = theta / 31 of a node boundary) the hold
+smooths the jump over one step. At 8 samples per node, against 64, x at a
+node's end is within 1e-3 (node states are about +-0.5), while the node
+mean, which sees that first step, is within 0.03 (0.006 on average);
+tests/test_dde.py states the tolerances. The loop over steps is compiled
+(:mod:`sim_backend.dde_kernels`).
 
 State. The reservoir runs on from one input to the next, as the fibre loop
 does: x's history over the last delay and the high-pass state y carry over.
@@ -30,7 +34,8 @@ does: x's history over the last delay and the high-pass state y carry over.
 delay line and y = beta cos^2(phi0).
 
 Node states are x of Eq. (5), not normalised (DESIGN.md): the node's mean
-over its interval (``node_sampling: mean``) or x at its end (``end``).
+over its interval (``node_sampling: mean``, the default, as a scope
+averaging its 20 samples per node would give) or x at its end (``end``).
 
 Batches. ``respond_batch(U)`` advances B reservoirs, independent of each other
 and of the one ``respond`` drives, in one compiled call. They start at rest
@@ -98,9 +103,9 @@ class DdeSettings(BaseModel):
             "D of <xi(t) xi(t')> = D delta(t - t'), ns; x's noise std is about sqrt(D / 2 tau_L)"
         ),
     )
-    node_sampling: Literal["end", "mean"] = Field(
-        "end",
-        description="node state: x at the end of each node interval, or its mean over the interval",
+    node_sampling: Literal["mean", "end"] = Field(
+        "mean",
+        description="node state: mean of x over each node interval, or x at the interval's end",
     )
     reset_mode: Literal["keep", "rest"] = Field(
         "keep", description="at reset(): keep running (fibre loop) or restart from rest"
@@ -214,6 +219,7 @@ class DdeBackend(ReservoirBackend):
         self.y_rest = s.gain * math.cos(s.phase_offset_rad) ** 2
         self._coef, self._noise_x_std = self._coefficients()
         self._noisy = s.noise_strength > 0
+        self._no_noise = np.empty((0, 3, 1))
         self._single = self._rest(1)
         self._batch: _Reservoirs | None = None
 
@@ -275,6 +281,7 @@ class DdeBackend(ReservoirBackend):
             "kappa": s.feedback_strength,
             "beta": s.gain,
             "frac": self.frac,
+            "phi0": s.phase_offset_rad,
         }
         coef = np.array([values[k] for k in COEF_NAMES], dtype=np.float64)
         # Stationary covariance of the noisy band-pass alone: A P + P A^T + D b b^T = 0.
@@ -288,15 +295,14 @@ class DdeBackend(ReservoirBackend):
 
     def _advance(self, res: _Reservoirs, u: np.ndarray) -> np.ndarray:
         """Run ``res`` through inputs u of shape (N, B); node states (N, B)."""
-        phase = (math.pi / 4) * u + self.settings.phase_offset_rad
         n_res = u.shape[1]
         if self._noisy:
             noise = self.rng.standard_normal((self.steps_per_input, 3, n_res))
         else:
-            noise = np.empty((0, 3, n_res))
+            noise = self._no_noise
         out = np.empty((self.n_nodes, n_res))
         res.pos = advance(
-            res.hist, res.pos, res.y, phase, self.spn, self.di, self._coef, noise, self.mean, out
+            res.hist, res.pos, res.y, u, self.spn, self.di, self._coef, noise, self.mean, out
         )
         return out
 

@@ -50,6 +50,7 @@ _C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8 = (
     4.710075779937336e-14,
 )
 _INV_PI = 1.0 / math.pi
+_QUARTER_PI = math.pi / 4
 # pi split in two (Cody-Waite): _PI_A has 33 significant bits, so k * _PI_A is
 # exact for |k| < 2**20 and a - k pi keeps full precision for any |a| < 3e6.
 _PI_A = 3.1415926534682512
@@ -82,6 +83,7 @@ COEF_NAMES = (
     "kappa",
     "beta",
     "frac",
+    "phi0",
 )
 
 
@@ -114,7 +116,7 @@ def advance(
     hist: np.ndarray,
     pos: int,
     y: np.ndarray,
-    phase: np.ndarray,
+    u: np.ndarray,
     spn: int,
     di: int,
     coef: np.ndarray,
@@ -134,11 +136,12 @@ def advance(
             ``hist[pos]`` is x now. Updated in place.
         pos: ring index of x now.
         y: high-pass state of Eq. (6), shape ``(B,)``; updated in place.
-        phase: MZM input phase ``(pi/4) u + phi0`` per node, shape ``(N, B)``.
+        u: masked input per node (Eq. 1-2, held for theta), shape ``(N, B)``;
+            the MZM phase is ``(pi/4) u + phi0``.
         spn: integration steps per node interval.
         di: whole steps in the delay, ``floor(tau / dt) >= 1``.
         coef: step coefficients, laid out as :data:`COEF_NAMES`.
-        noise: standard normals, shape ``(N * spn, 3, B)``, or ``(0, 3, B)``
+        noise: standard normals, shape ``(N * spn, 3, B)``, or shape ``(0, ...)``
             for no noise.
         mean: node state = mean of x over the node (exact for the step's
             forcing) if True, else x at the node's end.
@@ -147,9 +150,13 @@ def advance(
     Returns:
         The ring index of x after the input.
     """
-    kappa, beta, frac = coef[18], coef[19], coef[20]
+    kappa, beta, frac, phi0 = coef[18], coef[19], coef[20], coef[21]
     w_near = 1.0 - frac
-    n_nodes, n_res = phase.shape
+    n_nodes, n_res = u.shape
+    phase = np.empty((n_nodes, n_res))
+    for i in range(n_nodes):
+        for b in range(n_res):
+            phase[i, b] = _QUARTER_PI * u[i, b] + phi0
     n_steps = n_nodes * spn
     size = hist.shape[0]
     # Chunks of at most di steps (the delayed x is known), and short enough

@@ -96,12 +96,12 @@ def test_end_sampling_converges_to_independent_rk4():
     the exact-step scheme converges to the same solution as RK4.
     """
     inputs = masked_inputs(4)
-    be8 = make(samples_per_node=8)
+    be8 = make(samples_per_node=8, node_sampling="end")
     ref = rk4_reference(
         inputs, 256, 0.4, 599 * 256, be8.tau_l_ns, be8.tau_h_ns, 0.9, 1.0, -math.pi / 4
     )
     v8 = run(be8, inputs)
-    v64 = run(make(samples_per_node=64), inputs)
+    v64 = run(make(samples_per_node=64, node_sampling="end"), inputs)
     assert np.abs(ref).max() > 0.3  # the test drives the reservoir hard
     assert np.abs(v8 - ref).max() < 3e-3
     assert np.abs(v64 - ref).max() < 1e-3
@@ -111,9 +111,9 @@ def test_end_sampling_converges_to_independent_rk4():
 def test_end_sampling_converges_with_step():
     """'end' at 8 samples per node within 2e-3 of 64 (measured 1.0e-3) over 20 inputs."""
     inputs = masked_inputs(20)
-    v8 = run(make(samples_per_node=8), inputs)
-    v16 = run(make(samples_per_node=16), inputs)
-    v64 = run(make(samples_per_node=64), inputs)
+    v8 = run(make(samples_per_node=8, node_sampling="end"), inputs)
+    v16 = run(make(samples_per_node=16, node_sampling="end"), inputs)
+    v64 = run(make(samples_per_node=64, node_sampling="end"), inputs)
     e8, e16 = np.abs(v8 - v64).max(), np.abs(v16 - v64).max()
     assert e8 < 2e-3
     assert e16 < e8 / 2  # at least first order; measured ~3x per halving
@@ -193,7 +193,13 @@ def test_rest_is_a_fixed_point():
 @pytest.mark.parametrize("spn", [4, 16])
 def test_noise_integrated_independently_of_step(spn):
     """Stationary std of x from xi alone matches the Lyapunov value at any step size."""
-    be = make(seed=3, feedback_strength=0.0, noise_strength=1e-5, samples_per_node=spn)
+    be = make(
+        seed=3,
+        feedback_strength=0.0,
+        noise_strength=1e-5,
+        samples_per_node=spn,
+        node_sampling="end",
+    )
     run(be, np.zeros((2, N)))
     v = run(be, np.zeros((6, N)))
     expected = be.describe()["physics"]["noise_x_std"]
@@ -202,9 +208,9 @@ def test_noise_integrated_independently_of_step(spn):
 
 
 def test_noise_is_seeded_and_mean_sampling_averages_it():
-    a = run(make(seed=1, noise_strength=1e-5), np.zeros((2, N)))
-    b = run(make(seed=1, noise_strength=1e-5), np.zeros((2, N)))
-    c = run(make(seed=2, noise_strength=1e-5), np.zeros((2, N)))
+    a = run(make(seed=1, noise_strength=1e-5, node_sampling="end"), np.zeros((2, N)))
+    b = run(make(seed=1, noise_strength=1e-5, node_sampling="end"), np.zeros((2, N)))
+    c = run(make(seed=2, noise_strength=1e-5, node_sampling="end"), np.zeros((2, N)))
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     m = run(make(seed=1, noise_strength=1e-5, node_sampling="mean"), np.zeros((4, N)))
     # The node mean over theta = 31 tau_L averages the noise down by about sqrt(31 / 2).
@@ -226,7 +232,7 @@ def test_noise_is_seeded_and_mean_sampling_averages_it():
         ({"lowpass_hz": -1.0}, None, "backend.dde.lowpass_hz", "greater than 0"),
         ({"highpass_hz": 2e10}, None, "backend.dde.highpass_hz", "below lowpass_hz"),
         ({"noise_strength": -1e-6}, None, "backend.dde.noise_strength", "greater than or equal"),
-        ({"node_sampling": "middle"}, None, "backend.dde.node_sampling", "'end' or 'mean'"),
+        ({"node_sampling": "middle"}, None, "backend.dde.node_sampling", "'mean' or 'end'"),
         ({"reset_mode": "never"}, None, "backend.dde.reset_mode", "'keep' or 'rest'"),
         ({"feedback_strength": float("nan")}, None, "backend.dde.feedback_strength", "finite"),
         ({"kappa": 0.9}, None, "backend.dde.kappa", "unknown key"),
@@ -256,8 +262,9 @@ def test_delay_off_the_step_grid_converges():
     measured against 64 (also off-grid): 2.1e-3 and 5e-5.
     """
     inputs = masked_inputs(10)
-    ref = run(make(delay_ns=239.61, samples_per_node=64), inputs)
-    b8, b32 = make(delay_ns=239.61), make(delay_ns=239.61, samples_per_node=32)
+    end = {"delay_ns": 239.61, "node_sampling": "end"}
+    ref = run(make(samples_per_node=64, **end), inputs)
+    b8, b32 = make(**end), make(samples_per_node=32, **end)
     assert b8.frac == pytest.approx(0.2) and b32.frac == pytest.approx(0.8)
     assert np.abs(run(b8, inputs) - ref).max() < 4e-3
     assert np.abs(run(b32, inputs) - ref).max() < 2e-4

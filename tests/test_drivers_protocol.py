@@ -18,6 +18,25 @@ from drivers.scpi import InstrumentTimeout, ScpiError, WrongInstrument
 from labrl.errors import InstrumentError, SafetyError
 from sim_backend.emulator import EmulatorConfig, FaultConfig, running_emulator
 
+#: What safe_shutdown sends: outputs off, stop, then a read-back (a query, so it has run).
+SHUTDOWN = [
+    "OUTPut1:STATe OFF",
+    "OUTPut2:STATe OFF",
+    "AWGControl:STOP",
+    "OUTPut1:STATe?",
+    "OUTPut2:STATe?",
+]
+
+
+def eventually(condition, timeout_s: float = 2.0) -> bool:
+    """Writes are not acknowledged: poll the emulator's model until ``condition()`` holds."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.005)
+    return condition()
+
 
 @pytest.fixture
 def emu():
@@ -114,7 +133,7 @@ def test_delete_refused_while_running(emu):
         assert not any("DELete" in c for c in emu.awg.command_log)
         awg.stop()
         awg.delete_waveform("w")
-        assert "w" not in emu.awg.waveforms
+        assert "w" not in awg.waveform_names()
 
 
 def test_safe_shutdown_and_context_exit(emu):
@@ -123,9 +142,10 @@ def test_safe_shutdown_and_context_exit(emu):
         awg.ch1.waveform = "w"
         awg.ch1.output_enabled = True
         awg.run()
-        assert emu.awg.channels[1].output and emu.awg.run_state == 2
-    assert not emu.awg.channels[1].output and emu.awg.run_state == 0
-    assert emu.awg.command_log[-3:] == ["OUTPut1:STATe OFF", "OUTPut2:STATe OFF", "AWGControl:STOP"]
+        assert awg.run_state == 2 and awg.ch1.output_enabled  # queries: the writes have landed
+        assert emu.awg.channels[1].output
+    assert eventually(lambda: not emu.awg.channels[1].output and emu.awg.run_state == 0)
+    assert emu.awg.command_log[-5:] == SHUTDOWN
     awg.close()  # again: harmless
 
 
@@ -178,14 +198,16 @@ def test_scope_arm_wait_fetch(emu):
 
 
 def test_arm_deadline_expires():
-    with running_emulator(EmulatorConfig(arming_time_s=5.0)) as emu:
-        with DPO72304SX(emu.scope_resource, timeout_s=1.0) as scope:
-            scope.stop_after = "SEQuence"
-            t0 = time.monotonic()
-            with pytest.raises(InstrumentTimeout, match="TRIGger:STATE.*0.2 s.*ARMED"):
-                scope.arm(timeout_s=0.2, interval_s=1e-3)
-            assert 0.19 < time.monotonic() - t0 < 0.6
-            assert isinstance(InstrumentTimeout("x"), TimeoutError)
+    with (
+        running_emulator(EmulatorConfig(arming_time_s=5.0)) as emu,
+        DPO72304SX(emu.scope_resource, timeout_s=1.0) as scope,
+    ):
+        scope.stop_after = "SEQuence"
+        t0 = time.monotonic()
+        with pytest.raises(InstrumentTimeout, match="TRIGger:STATE.*0.2 s.*ARMED"):
+            scope.arm(timeout_s=0.2, interval_s=1e-3)
+        assert 0.19 < time.monotonic() - t0 < 0.6
+        assert isinstance(InstrumentTimeout("x"), TimeoutError)
 
 
 def test_opc_deadline_expires_without_trigger(emu):
@@ -213,7 +235,7 @@ def test_lost_connection_is_reported(emu):
     awg = AWG70002A(emu.awg_resource, timeout_s=0.3)
     awg.open()
     emu.awg.kill()
-    with pytest.raises((InstrumentError)):
+    with pytest.raises(InstrumentError):
         for _ in range(3):  # the first write may still land in the socket buffer
             awg.ask("AWGControl:RSTate?")
     awg.close()

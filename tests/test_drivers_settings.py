@@ -30,10 +30,14 @@ def test_there_are_descriptors():
     assert len(list(descriptors())) >= 30
 
 
-@pytest.mark.parametrize("name,attr", list(descriptors()), ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(
+    "name,attr", list(descriptors()), ids=lambda x: x if isinstance(x, str) else ""
+)
 def test_descriptor_docstring_form(name, attr):
     doc = " ".join((attr.__doc__ or "").split())
-    assert DOC_FORM.match(doc), f"{name}: docstring {doc!r} lacks 'Control ... (type, unit, range).'"
+    assert DOC_FORM.match(doc), (
+        f"{name}: docstring {doc!r} lacks 'Control ... (type, unit, range).'"
+    )
     if attr.get_command is None:
         assert doc.startswith("Set"), name
     if attr.set_command is None:

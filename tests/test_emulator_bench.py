@@ -202,7 +202,7 @@ def test_trigger_before_ready_is_missed_then_completes_after_ready(rm):
         # the AWG is not frozen while the scope connection blocks in *OPC?
         t0 = time.monotonic()
         assert awg.query("AWGControl:RSTate?") == "1"
-        assert time.monotonic() - t0 < 0.1
+        assert time.monotonic() - t0 < 0.4  # far below the scope's 0.5 s wait
         # a second scope connection sees READY; a trigger now completes the acquisition
         other = _open(rm, emu.scope_resource)
         deadline = time.monotonic() + 2

@@ -88,3 +88,10 @@ def test_recipe_snippet_names_both_resources():
     assert "kind: awg-osc" in text
     assert "backend.awg_osc.awg.resource=TCPIP0::127.0.0.1::1::SOCKET" in text
     assert "backend.awg_osc.scope.resource=TCPIP0::127.0.0.1::2::SOCKET" in text
+
+
+def test_emulate_is_declared_as_a_labrl_command():
+    from importlib.metadata import entry_points
+
+    (ep,) = [e for e in entry_points(group="labrl.commands") if e.name == "emulate"]
+    assert ep.load() is register

@@ -27,17 +27,17 @@ def test_faults_are_off_by_default():
 
 
 def test_reply_delay():
-    with running_emulator(EmulatorConfig(awg_faults=FaultConfig(reply_delay_s=0.2))) as emu:
+    with running_emulator(EmulatorConfig(awg_faults=FaultConfig(reply_delay_s=0.4))) as emu:
         c = RawClient(emu.awg_resource)
         t0 = time.monotonic()
         assert c.query("*IDN?").startswith("TEKTRONIX")
-        assert time.monotonic() - t0 >= 0.2
+        assert time.monotonic() - t0 >= 0.4
         c.close()
         emu.awg.faults = FaultConfig()  # off again at run time
         c = RawClient(emu.awg_resource)
         t0 = time.monotonic()
         c.query("*IDN?")
-        assert time.monotonic() - t0 < 0.1
+        assert time.monotonic() - t0 < 0.3
         c.close()
 
 

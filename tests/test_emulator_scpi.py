@@ -66,6 +66,8 @@ def test_split_units_marks_malformed_block():
         ("+.5", None, 0.5),
         ("-1", None, -1.0),
         ("12ns", "S", 12e-9),
+        ("#H1F", None, 31.0),
+        ("#B101", None, 5.0),
     ],
 )
 def test_parse_number_nr1_nr2_nr3_and_suffixes(text, unit, value):
@@ -265,3 +267,9 @@ def test_sockets_have_nodelay_and_serve_clients_in_turn(emu):
     socks = list(emu.scope._conns)
     assert socks and all(s.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) for s in socks)
     c.close()
+
+
+def test_lex_error_before_a_block_skips_the_whole_block():
+    units = split_units(b'DATA "w" 0,#14;;;;;*IDN?')
+    assert [u.header for u in units] == ["DATA", "*IDN"]
+    assert units[0].error.code == -103 and units[1].error is None

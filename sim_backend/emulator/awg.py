@@ -77,6 +77,7 @@ class AwgInstrument(ScpiInstrument):
     """The AWG70002A model; ``bench`` receives its plays."""
 
     idn = "TEKTRONIX,AWG70002A,B030597,FV:7.1.0170.0"
+    options = "225"  # 25 GS/s sample rate option
 
     def __init__(self, bench: Bench):
         self.bench = bench

@@ -12,6 +12,7 @@ Commands (short form in capitals; ``<x>`` is a channel 1-4):
 ``HORizontal:POSition <%>``                 0-100: where the trigger sits in the record
 ``HORizontal:DELay:MODe ON|OFF``, ``HORizontal:DELay:TIMe <s>``
 ``CH<x>:SCAle`` (1 mV to 1 V/div), ``CH<x>:OFFSet`` (+-2.5 V), ``CH<x>:POSition`` (+-5 div)
+``CH<x>:TERmination`` (50 ohm only), ``CH<x>:BANdwidth`` (stored; the detector sets the band)
 ``TRIGger:A:EDGE:SOUrce CH<x>|AUXiliary|LINE``, ``TRIGger:A:EDGE:SLOpe RISe|FALL|EITHer``
 ``TRIGger:A:LEVel[:CH<x>] <V>``             +-5 V; without CH<x>: the current source's
 ``TRIGger:A:MODe AUTO|NORMal``, ``TRIGger:A:TYPe EDGE``, ``TRIGger:STATE?``
@@ -77,6 +78,7 @@ SCALE_MAX_V = 1.0
 OFFSET_MAX_V = 2.5
 POSITION_MAX_DIV = 5.0
 TRIGGER_LEVEL_MAX_V = 5.0
+BANDWIDTH_MAX_HZ = 23e9
 CODES_PER_DIV = 25
 CHANNELS = (1, 2, 3, 4)
 
@@ -88,6 +90,7 @@ class Vertical:
     scale_v: float = 0.1
     offset_v: float = 0.0
     position_div: float = 0.0
+    bandwidth_hz: float = 23e9
 
 
 @dataclass
@@ -406,6 +409,12 @@ class ScopeInstrument(ScpiInstrument):
             set=self._ch_position_set,
             query=lambda r: nr3(self._v(r).position_div),
         )
+        t.add("CH<x>:TERmination", set=self._ch_term_set, query=lambda r: nr3(50.0))
+        t.add(
+            "CH<x>:BANdwidth",
+            set=self._ch_bw_set,
+            query=lambda r: nr3(self._v(r).bandwidth_hz),
+        )
         t.add("TRIGger:A:EDGE:SOUrce", set=self._tsource_set, query=lambda r: self.trigger_source)
         t.add(
             "TRIGger:A:EDGE:SLOpe",
@@ -525,6 +534,15 @@ class ScopeInstrument(ScpiInstrument):
         self._v(r).position_div = r.number(
             0, -POSITION_MAX_DIV, POSITION_MAX_DIV, "DIV", what="position"
         )
+
+    def _ch_term_set(self, r: Request) -> None:
+        r.expect(1)
+        self._ch(r)
+        r.number(0, 50.0, 50.0, "OHM", what="termination (the SX inputs are 50 ohm)")
+
+    def _ch_bw_set(self, r: Request) -> None:
+        r.expect(1)
+        self._v(r).bandwidth_hz = r.number(0, 1e6, BANDWIDTH_MAX_HZ, "HZ", what="bandwidth")
 
     def _tsource_set(self, r: Request) -> None:
         r.expect(1)

@@ -212,6 +212,12 @@ def _skip_unit(msg: bytes, i: int) -> int:
             q = msg.find(bytes((c,)), i + 1)
             i = n if q < 0 else q + 1
             continue
+        if c == 0x23 and i + 1 < n and 0x31 <= msg[i + 1] <= 0x39:  # a block: skip its payload
+            nd = msg[i + 1] - 0x30
+            digits = msg[i + 2 : i + 2 + nd]
+            if len(digits) == nd and digits.isdigit():
+                i = i + 2 + nd + int(digits)
+                continue
         i += 1
     return n
 
@@ -352,6 +358,8 @@ def parse_number(text: str, unit: str | None = None) -> float:
     ``unit`` is the base unit allowed as suffix (``"V"``, ``"HZ"``, ``"S"``).
     As in SCPI, ``M`` is milli except in ``MHZ`` and ``MOHM`` (mega).
     """
+    if _NONDECIMAL.match(text):  # IEEE 488.2 non-decimal numeric: #H1F, #Q17, #B101
+        return float(int(text[2:], {"H": 16, "Q": 8, "B": 2}[text[1].upper()]))
     m = _NUMBER.match(text)
     if m is None:
         raise ScpiError(-104, f"not a number: {text!r}")
@@ -648,6 +656,7 @@ class ScpiInstrument:
     """
 
     idn = "EMULATOR,NONE,0,0"
+    options = "0"
     events_need_esr = False
     supports_header = False
 
@@ -862,6 +871,7 @@ class ScpiInstrument:
         t.add("*SRE", set=sre_set, query=lambda r: str(self.sre))
         t.add("*STB", query=stb)
         t.add("*TST", query=lambda r: "0")
+        t.add("*OPT", query=lambda r: self.options)
 
 
 def _log_params(params: list[Param], block_label: Callable[[int], str] | None) -> str:

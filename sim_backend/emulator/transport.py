@@ -233,7 +233,13 @@ class InstrumentServer:
             reply = b";".join(parts) + b"\n"
             if any(isinstance(p, BlockBytes) for p in parts) and state.take_truncate():
                 reply = _truncate(parts)
-            conn.sock.sendall(reply)
+            # blocking send: a slow reader of a large block must not be dropped by the
+            # receive poll timeout; kill() still ends it by shutting the socket down
+            conn.sock.settimeout(None)
+            try:
+                conn.sock.sendall(reply)
+            finally:
+                conn.sock.settimeout(0.2)
         if state.count_message():
             with contextlib.suppress(OSError):
                 conn.sock.shutdown(socket.SHUT_RDWR)

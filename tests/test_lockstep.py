@@ -1,0 +1,62 @@
+"""Lockstep trials give each trial exactly what it gets alone."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from labrl.backend import get_backend
+from labrl.lockstep import train_many, trial_recipe
+from labrl.loop import Seeds, train
+from labrl.recipe import load_recipe
+from labrl.runs import RunDirectory
+from labrl.update_kernel import sequential_update_2, sequential_update_many
+
+
+def without_timing(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+def test_batch_kernel_is_bitwise_the_single_kernel():
+    rng = np.random.default_rng(0)
+    t, m, n = 3, 300, 600
+    v = rng.random((t, m, n), dtype=np.float32)
+    vn = rng.random((t, m, n), dtype=np.float32)
+    act = rng.integers(0, 2, (t, m))
+    rew = -(rng.random((t, m)) < 0.1).astype(np.float32)
+    term = rew < 0
+    idx = rng.integers(0, m, (t, 256))
+    w = rng.uniform(-0.1, 0.1, (t, 2, n)).astype(np.float32)
+    many = w.copy()
+    sequential_update_many(many, v, act, rew, vn, term, idx, np.array([0, 2]), 4e-4, 0.995)
+    for i in range(t):
+        one = w[i].copy()
+        if i != 1:
+            sequential_update_2(one, v[i], act[i], rew[i], vn[i], term[i], idx[i], 4e-4, 0.995)
+        assert np.array_equal(many[i], one), i
+
+
+def test_train_many_equals_each_seed_alone(tmp_path):
+    recipe = load_recipe(None, ["run.episodes=25", "run.state_interval_s=0"])
+    seeds = [0, 5, 9]
+    dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
+    summaries = train_many(recipe, seeds, dirs)
+    assert [s["status"] for s in summaries] == ["completed"] * 3
+    for s, d in zip(seeds, dirs, strict=True):
+        r = trial_recipe(recipe, s)
+        alone = RunDirectory.create(tmp_path / "alone", f"s{s}")
+        be = get_backend("sim").from_recipe(r, Seeds(s).backend())
+        be.open()
+        train(r, be, alone)
+        be.close()
+        assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
+        assert np.array_equal(d.load_checkpoint(25)[1], alone.load_checkpoint(25)[1])
+        assert d.read_summary()["episodes"] == 25
+    # the trials differ from each other (different seeds)
+    assert without_timing(dirs[0].read_episodes()) != without_timing(dirs[1].read_episodes())
+
+
+def test_a_diverging_trial_stops_alone(tmp_path):
+    recipe = load_recipe(None, ["run.episodes=6", "agent.alpha=5", "agent.batch=32"])
+    dirs = [RunDirectory.create(tmp_path, f"s{s}") for s in (0, 1)]
+    summaries = train_many(recipe, [0, 1], dirs)
+    assert {s["status"] for s in summaries} == {"diverged"}
