@@ -146,7 +146,12 @@ def parse_grid(item: str) -> Axis:
         if not piece:
             raise InputError(f"--grid {key}: empty value in {rest!r}")
         expanded = expand_range(piece)
-        if expanded is None:
+        if expanded is None and re.fullmatch(_NUMBER, piece):
+            # One canonical text per number: "4e-4" (a string to YAML 1.1) -> "0.0004".
+            integral = not any(c in piece for c in ".eE")
+            d = Decimal(piece)
+            texts.append(format(d, "f") if integral else _float_text(d))
+        elif expanded is None:
             try:
                 yaml.safe_load(piece)
             except yaml.YAMLError as exc:
@@ -426,6 +431,8 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
             with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
                 code = execute(rec, rd.path.parent, True, body, run_dir=rd, done=done)
             message = _last_message(err.getvalue()) if code else None
+            if message:
+                message = message.removesuffix(f" ({rd.path})")
             summary = rd.read_summary()
         episodes = rd.read_episodes()
         row.update(

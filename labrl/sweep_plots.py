@@ -149,11 +149,15 @@ def plot_sweep(
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     numeric_x = all(_number(t) is not None for c in table.values() for t in c["x_text"])
     n_max = 0
+    # Curves share x values: shift each a little so their min-max bars do not hide each other.
+    all_x = np.concatenate([t["x"] for t in table.values()])
+    span = float(all_x.max() - all_x.min()) or 1.0
+    shift = 0.008 * span
     for i, (cval, t) in enumerate(table.items()):
         n_max = max(n_max, int(t["n"].max()))
         label = f"{key_label(curve)} = {cval}" if curve else "median over trials"
         ax.errorbar(
-            t["x"],
+            t["x"] + (i - (len(table) - 1) / 2) * shift,
             t["median"],
             yerr=[t["median"] - t["min"], t["max"] - t["median"]],
             color=colours[i % len(colours)],
@@ -169,7 +173,7 @@ def plot_sweep(
     if threshold is not None:
         ax.axhline(threshold, color="tab:gray", ls="--", lw=1.0, label=f"solved ({threshold:g})")
     ax.set_xlabel(key_label(x))
-    ax.set_ylabel(ylabel or "max 100-episode average reward")
+    ax.set_ylabel(ylabel or "max of the 100-episode average reward")
     ax.set_title(title or f"median of {n_max} trials; bars: min to max", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)

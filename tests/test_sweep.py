@@ -1,0 +1,291 @@
+"""``labrl sweep``: grid parsing, validation, trials on Dask, resume, failures, retries."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from labrl.errors import InputError
+from labrl.sweep import (
+    TrialSpec,
+    expand,
+    expand_range,
+    parse_grid,
+    parse_seeds,
+    plan_sweep,
+    point_id,
+    register_sweep,
+    run_sweep,
+    run_trial,
+)
+from tests.conftest import LAB_CONFIGS, ROOT
+
+PNG = b"\x89PNG\r\n\x1a\n"
+#: 3 CartPole episodes on a noise-free sim: a trial takes well under a second once warm.
+TINY = ["--episodes", "3", "--set", "backend.sim.noise_std=0.0", "--set", "run.state_interval_s=0"]
+TINY_SETS = ["backend.sim.noise_std=0.0", "run.state_interval_s=0"]
+#: With these, agent.alpha=10 makes the weights non-finite within the first episode.
+DIVERGE_SETS = [*TINY_SETS, "agent.learn_start=1", "agent.batch=8"]
+
+
+def sweep_app() -> typer.Typer:
+    """The sweep commands on their own app (labrl.cli registers them the same way)."""
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    register_sweep(app)
+    register_sweep(app)  # idempotent: a second registration adds nothing
+    return app
+
+
+def sweep_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    """``labrl sweep ...`` in a fresh process, as a user runs it."""
+    code = "from labrl.cli import app; from labrl.sweep import register_sweep; "
+    code += "register_sweep(app); app()"
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run(
+        [sys.executable, "-c", code, "sweep", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=ROOT,
+    )
+
+
+def read_rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "trials.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """One 2-worker LocalCluster (loopback) shared by the tests that pass --scheduler."""
+    distributed = pytest.importorskip("distributed")
+    lc = distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    )
+    yield lc
+    lc.close()
+
+
+# -- grid parsing -------------------------------------------------------------------
+def test_range_includes_stop_and_rounds_to_the_literals():
+    values = expand_range("0:1.2:0.1")
+    assert values is not None and len(values) == 13
+    assert values[:4] == ["0.0", "0.1", "0.2", "0.3"] and values[-1] == "1.2"
+    assert expand_range("0:10:5") == ["0", "5", "10"]
+    assert expand_range("1e-5:3e-5:1e-5") == ["0.00001", "0.00002", "0.00003"]
+    assert expand_range("1.5:0:-0.5") == ["1.5", "1.0", "0.5", "0.0"]
+    assert expand_range("0:1.25:0.5") == ["0.0", "0.5", "1.0"]  # stop not on the grid
+    assert expand_range("TCPIP0::1::INSTR") is None  # not a range: a plain value
+
+
+def test_parse_grid_lists_ranges_and_canonical_numbers():
+    axis = parse_grid("reservoir.input_bias=0:0.2:0.1,0.8")
+    assert axis.key == "reservoir.input_bias"
+    assert axis.values == [0.0, 0.1, 0.2, 0.8]
+    # YAML 1.1 reads "4e-4" as a string: it becomes a float text
+    assert parse_grid("agent.alpha=4e-4,1e-5").values == [0.0004, 0.00001]
+    assert parse_grid("backend.kind=sim,dde").values == ["sim", "dde"]
+    assert parse_seeds("3:5:1") == [3, 4, 5]
+
+
+@pytest.mark.parametrize(
+    "item, words",
+    [
+        ("reservoir.input_bias", "KEY=V1"),
+        ("reservoir.input_bias=0:1:0", "step must not be 0"),
+        ("reservoir.input_bias=1:0:0.1", "away from stop"),
+        ("reservoir.input_bias=0.1,0.10", "given twice"),
+        ("reservoir.input_bias=0.1,,0.2", "empty value"),
+        ("run.seed=0,1", "--trials"),
+        ("reservoir..x=1", "dotted recipe key"),
+    ],
+)
+def test_parse_grid_rejects(item, words):
+    with pytest.raises(InputError, match=words):
+        parse_grid(item)
+
+
+def test_expansion_is_the_product_times_the_seeds(tmp_path):
+    plan = plan_sweep(
+        LAB_CONFIGS / "mountaincar_dde.yaml",
+        ["reservoir.input_bias=0:1.2:0.1", "backend.dde.feedback_strength=0,0.9"],
+        tmp_path / "s",
+        trials=3,
+    )
+    assert len(plan.trials) == 13 * 2 * 3
+    assert len({t.run_dir for t in plan.trials}) == len(plan.trials)
+    assert len({t.recipe_sha for t in plan.trials}) == len(plan.trials)
+    first = plan.trials[0]
+    assert first.point == {"reservoir.input_bias": "0.0", "backend.dde.feedback_strength": "0"}
+    assert [t.seed for t in plan.trials[:3]] == [0, 1, 2]
+    assert Path(first.run_dir).name == "input_bias=0.0_feedback_strength=0-seed0"
+    assert not plan.sequential and plan.meta["reward_threshold"] == -110.0
+    assert not (tmp_path / "s").exists()  # planning writes nothing
+    assert len(plan_sweep(None, [], tmp_path / "d").trials) == 10  # default: 10 seeds, no grid
+    assert [t.seed for t in plan_sweep(None, [], tmp_path / "e", seeds="4,7").trials] == [4, 7]
+    assert len(expand([])) == 1 and point_id({}) == "base"
+
+
+def test_awg_osc_sweeps_run_one_trial_at_a_time(tmp_path):
+    plan = plan_sweep(
+        LAB_CONFIGS / "cartpole_awg_osc.yaml", ["reservoir.input_bias=0.8,0.9"], tmp_path
+    )
+    assert plan.sequential
+    assert not plan_sweep(None, ["reservoir.input_bias=0.8,0.9"], tmp_path).sequential
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--grid", "reservoir.input_bais=0,1"], ["--grid reservoir.input_bais", "unknown key"]),
+        (["--grid", "reservoir.nodes=600,0"], ["--grid reservoir.nodes", "greater than or equal"]),
+        (["--grid", "backend.dde.feedback_strength=0,0.9"], ["has no effect"]),
+        (["--grid", "agent.alpha=1e-4", "--set", "agent.alpha=1e-3"], ["also given with --set"]),
+        (["--set", "agent.gama=0.9"], ["--set agent.gama", "unknown key"]),
+        (["--trials", "2", "--seeds", "0,1,2"], ["--trials 2"]),
+    ],
+)
+def test_bad_input_exits_2_naming_the_key_before_anything_runs(tmp_path, args, words):
+    out = tmp_path / "s"
+    res = CliRunner().invoke(sweep_app(), ["sweep", "--out", str(out), *args])
+    assert res.exit_code == 2, res.output
+    for w in words:
+        assert w in res.output
+    assert not out.exists()
+
+
+# -- real sweeps -------------------------------------------------------------------------
+def test_sweep_on_a_local_cluster_then_resume_skips_finished_trials(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["--grid", "reservoir.input_bias=0.8,0", "--trials", "2", *TINY, "--out", str(out)]
+    res = sweep_cli(*args, "--workers", "2", "--quiet")
+    assert res.returncode == 0, res.stderr
+    rows = read_rows(out)
+    assert len(rows) == 4 and {r["status"] for r in rows} == {"completed"}
+    assert sorted((r["reservoir.input_bias"], r["seed"]) for r in rows) == [
+        ("0", "0"),
+        ("0", "1"),
+        ("0.8", "0"),
+        ("0.8", "1"),
+    ]
+    assert all(int(r["episodes"]) == 3 and int(r["steps"]) >= 3 * 8 for r in rows)
+    assert all(float(r["wall_s"]) > 0 for r in rows)
+    dirs = sorted(p.name for p in (out / "trials").iterdir())
+    assert dirs == sorted(f"input_bias={b}-seed{s}" for b in ("0.8", "0") for s in (0, 1))
+    for r in rows:
+        run_dir = out / r["run_dir"]
+        assert (run_dir / "summary.json").is_file() and (run_dir / "recipe.yaml").is_file()
+        assert len((run_dir / "episodes.csv").read_text().splitlines()) == 4
+    png = (out / "sweep.png").read_bytes()
+    assert png[:8] == PNG and len(png) > 10_000
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/episodes.csv")}
+
+    # The same command again: nothing runs (no cluster needed), nothing is added.
+    again = sweep_cli(*args, "--workers", "2", "--quiet")
+    assert again.returncode == 0, again.stderr
+    assert "4 of 4 trials completed" in again.stdout
+    assert read_rows(out) == rows
+    assert {p: p.stat().st_mtime_ns for p in out.glob("trials/*/episodes.csv")} == stamps
+
+    # One more seed: only its two trials run (here one at a time, in this process).
+    more = CliRunner().invoke(
+        sweep_app(),
+        ["sweep", *args[:2], "--trials", "3", *TINY, "--out", str(out), "--workers", "0"],
+    )
+    assert more.exit_code == 0, more.output
+    new = read_rows(out)[4:]
+    assert sorted(r["seed"] for r in new) == ["2", "2"] and len(list(out.glob("trials/*"))) == 6
+    # Another recipe in the same folder is refused, not mixed in.
+    other = CliRunner().invoke(
+        sweep_app(), ["sweep", *args[:4], "--episodes", "4", "--out", str(out), "--workers", "0"]
+    )
+    assert other.exit_code == 2 and "another recipe" in other.output
+
+
+def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, cluster):
+    out = tmp_path / "sweep"
+    sets = [a for s in DIVERGE_SETS for a in ("--set", s)]
+    args = ["sweep", "--grid", "agent.alpha=4e-4,10", "--trials", "2", "--episodes", "3", *sets]
+    args += ["--out", str(out), "--scheduler", cluster.scheduler_address, "--quiet"]
+    res = CliRunner().invoke(sweep_app(), args)
+    assert res.exit_code == 1, res.output
+    rows = read_rows(out)
+    assert len(rows) == 4
+    by_alpha = {a: [r for r in rows if r["agent.alpha"] == a] for a in ("0.0004", "10")}
+    assert {r["status"] for r in by_alpha["0.0004"]} == {"completed"}
+    assert {r["status"] for r in by_alpha["10"]} == {"diverged"}
+    assert all("NaN/inf" in r["message"] for r in by_alpha["10"])
+    assert "2 of 4 trials completed, 2 failed" in res.output
+    # Re-running retries only the failed trials, from scratch.
+    res = CliRunner().invoke(sweep_app(), args)
+    assert res.exit_code == 1
+    rows = read_rows(out)
+    assert len(rows) == 6 and {r["agent.alpha"] for r in rows[4:]} == {"10"}
+
+
+def _dies_once(spec: TrialSpec) -> dict:
+    """Kill the worker process the first time a trial is tried, then run it."""
+    marker = Path(spec.run_dir + ".died")
+    if not marker.exists():
+        marker.write_text("killed\n")
+        os._exit(1)
+    return run_trial(spec)
+
+
+def test_a_trial_whose_worker_dies_is_run_again(tmp_path, cluster):
+    out = tmp_path / "sweep"
+    plan = plan_sweep(None, ["reservoir.input_bias=0.8"], out, trials=1, sets=TINY_SETS, episodes=3)
+    code = run_sweep(
+        plan, scheduler=cluster.scheduler_address, retries=2, quiet=True, trial_fn=_dies_once
+    )
+    assert code == 0
+    rows = read_rows(out)
+    assert [r["status"] for r in rows] == ["completed"]
+    assert Path(plan.trials[0].run_dir + ".died").exists()
+
+
+def test_a_trial_finished_before_a_kill_is_recorded_without_running_again(tmp_path):
+    out = tmp_path / "sweep"
+    plan = plan_sweep(None, ["reservoir.input_bias=0.8"], out, trials=1, sets=TINY_SETS, episodes=3)
+    first = run_trial(plan.trials[0])  # as if the sweep was killed before writing its row
+    assert first["status"] == "completed"
+    episodes = Path(first["run_dir"]) / "episodes.csv"
+    stamp = episodes.stat().st_mtime_ns
+    assert run_sweep(plan, workers=0, quiet=True, figure=False) == 0
+    assert [r["status"] for r in read_rows(out)] == ["completed"]
+    assert episodes.stat().st_mtime_ns == stamp
+
+
+def test_interrupted_sweep_exits_130_and_records_nothing(tmp_path):
+    plan = plan_sweep(None, [], tmp_path / "s", trials=2, sets=TINY_SETS, episodes=3)
+
+    def interrupt(spec: TrialSpec) -> dict:
+        raise KeyboardInterrupt
+
+    assert run_sweep(plan, workers=0, quiet=True, trial_fn=interrupt) == 130
+    assert not (tmp_path / "s" / "trials.csv").exists()
+
+
+def test_labrl_run_and_sweep_planning_do_not_import_dask(tmp_path):
+    code = f"""
+import sys
+from typer.testing import CliRunner
+from labrl.cli import app
+from labrl.sweep import register_sweep, plan_sweep
+register_sweep(app)
+res = CliRunner().invoke(app, ["run", "--episodes", "1", "--out", {str(tmp_path)!r}, "--quiet"])
+assert res.exit_code == 0, res.output
+plan_sweep(None, ["reservoir.input_bias=0,1"], {str(tmp_path / "s")!r}, trials=1)
+print(sorted(m for m in sys.modules if m.split(".")[0] in {{"dask", "distributed"}}))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
