@@ -465,6 +465,8 @@ class AwgOscBackend(ReservoirBackend):
         self._reset_stats()
         self.last_record: np.ndarray | None = None
         self.last_start: int | None = None
+        #: Warn at open() when running on nominal values (calibrate turns it off).
+        self.warn_nominal = True
 
     # -- conversion --------------------------------------------------------
     @property
@@ -537,7 +539,7 @@ class AwgOscBackend(ReservoirBackend):
         self._warn_bias()
 
     def _warn_bias(self) -> None:
-        if self.calibration is None:
+        if self.calibration is None and self.warn_nominal:
             log.warning(
                 "awg-osc: no calibration file; nominal V_pi %.3g V, gain %.3g dB, peak %.3g V "
                 "(run `labrl calibrate` for calibrated node states)",

@@ -143,6 +143,7 @@ def run_calibration(
     """Measure, fit and write the calibration for ``recipe``'s awg-osc settings."""
     settings = recipe.backend_settings("awg-osc").model_copy(update={"calibration_file": None})
     backend = AwgOscBackend(recipe, settings, np.random.default_rng(recipe.run.seed))
+    backend.warn_nominal = False  # nominal values are what calibration replaces
     backend.open()  # safety check, configuration, whole-record delay search
     try:
         echo(f"AWG:   {backend.awg.idn}")

@@ -114,14 +114,27 @@ class SimBackend(ReservoirBackend):
             self._pole = math.exp(-theta_s / tau)
             self._leak = (tau / theta_s) * (1.0 - self._pole)
         self._levels = (1 << settings.adc_bits) - 1 if settings.adc_bits else 0
-        self._noise = np.zeros((1, self.n_nodes), dtype=np.float32)
         self._out = np.empty((1, self.n_nodes), dtype=np.float32)
+        # Noise is drawn NOISE_BLOCK inputs at a time (one generator call instead
+        # of one per step); the unused rows are part of the resumable state.
+        self._noise_block = np.zeros((self.NOISE_BLOCK, self.n_nodes), dtype=np.float32)
+        self._noise_row = self.NOISE_BLOCK if settings.noise_std > 0 else 0
+
+    NOISE_BLOCK = 64
+
+    def _next_noise(self) -> np.ndarray:
+        """Noise for one input, (1, N): the next row of the current block."""
+        if self._noise_row == self.NOISE_BLOCK:
+            self.rng.standard_normal(dtype=np.float32, out=self._noise_block)
+            self._noise_block *= np.float32(self.settings.noise_std)
+            self._noise_row = 0
+        row = self._noise_row
+        if self.settings.noise_std > 0:
+            self._noise_row += 1
+        return self._noise_block[row : row + 1]
 
     def _run(self, U: np.ndarray, out: np.ndarray, noise: np.ndarray) -> np.ndarray:
         s = self.settings
-        if s.noise_std > 0:
-            self.rng.standard_normal(dtype=np.float32, out=noise)
-            noise *= np.float32(s.noise_std)
         _elm_kernel(
             U,
             noise,
@@ -139,14 +152,27 @@ class SimBackend(ReservoirBackend):
     def respond(self, u: np.ndarray) -> np.ndarray:
         """Node values (N,) float32 for one masked input u (N,)."""
         U = np.ascontiguousarray(u, dtype=np.float64).reshape(1, -1)
-        return self._run(U, self._out, self._noise)[0].copy()
+        return self._run(U, self._out, self._next_noise())[0].copy()
 
     def respond_batch(self, U: np.ndarray) -> np.ndarray:
         """Node values (B, N) for B inputs, one compiled call."""
         U = np.ascontiguousarray(np.atleast_2d(U), dtype=np.float64)
         out = np.empty(U.shape, dtype=np.float32)
         noise = np.zeros(U.shape, dtype=np.float32)
+        if self.settings.noise_std > 0:
+            self.rng.standard_normal(dtype=np.float32, out=noise)
+            noise *= np.float32(self.settings.noise_std)
         return self._run(U, out, noise)
+
+    def get_state(self) -> dict[str, Any]:
+        """RNG state plus the drawn, unused noise rows."""
+        return {**super().get_state(), "noise_block": self._noise_block.copy(),
+                "noise_row": self._noise_row}  # fmt: skip
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        self._noise_block[:] = state["noise_block"]
+        self._noise_row = int(state["noise_row"])
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()

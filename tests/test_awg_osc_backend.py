@@ -350,3 +350,23 @@ def test_labrl_calibrate_command_writes_the_file(tmp_path):
         result = CliRunner().invoke(app, [*args, "--set", "safety.max_awg_vpp=0.28"])
         assert result.exit_code == 2 and "refused" in result.output
         assert len(emu.awg.command_log) == n
+
+
+def test_bench_figures_against_the_in_process_emulator(monkeypatch):
+    from drivers.bench import figures
+
+    monkeypatch.delenv("LABRL_AWG_RESOURCE", raising=False)
+    monkeypatch.delenv("LABRL_SCOPE_RESOURCE", raising=False)
+    assert figures("sim", quick=True) == {}
+    figs = figures("awg-osc", quick=True)
+    assert set(figs) == {
+        "awg_osc.step_ms",
+        "awg_osc.driver_ms",
+        "awg_osc.upload_ms",
+        "awg_osc.trigger_capture_ms",
+        "awg_osc.fetch_ms",
+        "awg_osc.extract_ms",
+    }
+    step, driver = figs["awg_osc.step_ms"], figs["awg_osc.driver_ms"]
+    assert step["unit"] == "ms" and 0 < driver["median"] < step["median"]
+    assert step["min"] <= step["median"] <= step["max"]

@@ -59,7 +59,8 @@ def test_same_seed_same_episodes_other_seed_differs(out):
 
 
 def test_sigkill_then_resume_gives_the_uninterrupted_episodes(out):
-    args = ["--episodes", "45", "--seed", "3", "--quiet", *QUICK]
+    # noise on: the resumed run must continue the same noise sequence
+    args = ["--episodes", "45", "--seed", "3", "--quiet", "--set", "run.state_interval_s=0"]
     ref = run_labrl("run", "--out", str(out / "ref"), *args)
     assert ref.returncode == 0, ref.stderr
     proc = subprocess.Popen(
