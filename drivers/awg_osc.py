@@ -539,7 +539,9 @@ class AwgOscBackend(ReservoirBackend):
         self._warn_bias()
 
     def _warn_bias(self) -> None:
-        if self.calibration is None and self.warn_nominal:
+        if self.calibration is None:
+            if not self.warn_nominal:
+                return
             log.warning(
                 "awg-osc: no calibration file; nominal V_pi %.3g V, gain %.3g dB, peak %.3g V "
                 "(run `labrl calibrate` for calibrated node states)",

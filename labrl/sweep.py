@@ -620,7 +620,7 @@ def _run_dask(
                 threads_per_worker=1,
                 processes=True,
                 host="127.0.0.1",
-                dashboard_address=None,
+                dashboard_address="127.0.0.1:0",  # loopback only, any free port
             )
             client = Client(cluster)
         else:

@@ -68,7 +68,11 @@ def cluster():
     """One 2-worker LocalCluster (loopback) shared by the tests that pass --scheduler."""
     distributed = pytest.importorskip("distributed")
     lc = distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
     )
     yield lc
     lc.close()
@@ -163,11 +167,13 @@ def test_bad_input_exits_2_naming_the_key_before_anything_runs(tmp_path, args, w
 
 
 # -- real sweeps -------------------------------------------------------------------------
-def test_sweep_on_a_local_cluster_then_resume_skips_finished_trials(tmp_path):
+def test_tiny_sweep_on_a_2_worker_cluster_then_resume_skips_finished_trials(tmp_path, cluster):
     out = tmp_path / "sweep"
     args = ["--grid", "reservoir.input_bias=0.8,0", "--trials", "2", *TINY, "--out", str(out)]
-    res = sweep_cli(*args, "--workers", "2", "--quiet")
-    assert res.returncode == 0, res.stderr
+    sched = ["--scheduler", cluster.scheduler_address]
+    res = CliRunner().invoke(sweep_app(), ["sweep", *args, *sched])
+    assert res.exit_code == 0, res.output
+    assert "4 of 4 trials completed, 0 failed" in res.output
     rows = read_rows(out)
     assert len(rows) == 4 and {r["status"] for r in rows} == {"completed"}
     assert sorted((r["reservoir.input_bias"], r["seed"]) for r in rows) == [
@@ -177,7 +183,7 @@ def test_sweep_on_a_local_cluster_then_resume_skips_finished_trials(tmp_path):
         ("0.8", "1"),
     ]
     assert all(int(r["episodes"]) == 3 and int(r["steps"]) >= 3 * 8 for r in rows)
-    assert all(float(r["wall_s"]) > 0 for r in rows)
+    assert all(float(r["wall_s"]) > 0 and r["mean_return"] for r in rows)
     dirs = sorted(p.name for p in (out / "trials").iterdir())
     assert dirs == sorted(f"input_bias={b}-seed{s}" for b in ("0.8", "0") for s in (0, 1))
     for r in rows:
@@ -188,10 +194,10 @@ def test_sweep_on_a_local_cluster_then_resume_skips_finished_trials(tmp_path):
     assert png[:8] == PNG and len(png) > 10_000
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/episodes.csv")}
 
-    # The same command again: nothing runs (no cluster needed), nothing is added.
-    again = sweep_cli(*args, "--workers", "2", "--quiet")
-    assert again.returncode == 0, again.stderr
-    assert "4 of 4 trials completed" in again.stdout
+    # The same command again: nothing runs, nothing is added.
+    again = CliRunner().invoke(sweep_app(), ["sweep", *args, *sched])
+    assert again.exit_code == 0, again.output
+    assert "4 of 4 trials completed" in again.output
     assert read_rows(out) == rows
     assert {p: p.stat().st_mtime_ns for p in out.glob("trials/*/episodes.csv")} == stamps
 
@@ -231,25 +237,38 @@ def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, cluster):
     assert len(rows) == 6 and {r["agent.alpha"] for r in rows[4:]} == {"10"}
 
 
+def _row(spec: TrialSpec) -> dict:
+    """A finished trial's row without training (for the cluster mechanics)."""
+    return {"point": spec.point_id, **spec.point, "seed": spec.seed, "status": "completed",
+            "run_dir": spec.run_dir, "recipe_sha": spec.recipe_sha, "wall_s": 0.0}  # fmt: skip
+
+
 def _dies_once(spec: TrialSpec) -> dict:
-    """Kill the worker process the first time a trial is tried, then run it."""
+    """Kill the worker process the first time a trial is tried."""
     marker = Path(spec.run_dir + ".died")
     if not marker.exists():
         marker.write_text("killed\n")
         os._exit(1)
-    return run_trial(spec)
+    return _row(spec)
 
 
 def test_a_trial_whose_worker_dies_is_run_again(tmp_path, cluster):
     out = tmp_path / "sweep"
-    plan = plan_sweep(None, ["reservoir.input_bias=0.8"], out, trials=1, sets=TINY_SETS, episodes=3)
+    plan = plan_sweep(None, ["reservoir.input_bias=0.8,0.9"], out, trials=1, sets=TINY_SETS)
     code = run_sweep(
         plan, scheduler=cluster.scheduler_address, retries=2, quiet=True, trial_fn=_dies_once
     )
     assert code == 0
-    rows = read_rows(out)
-    assert [r["status"] for r in rows] == ["completed"]
-    assert Path(plan.trials[0].run_dir + ".died").exists()
+    assert [r["status"] for r in read_rows(out)] == ["completed", "completed"]
+    assert all(Path(t.run_dir + ".died").exists() for t in plan.trials)
+
+
+def test_without_scheduler_a_local_cluster_of_w_workers_runs_the_trials(tmp_path):
+    plan = plan_sweep(None, ["reservoir.input_bias=0.8,0.9"], tmp_path / "s", trials=2)
+    assert run_sweep(plan, workers=1, quiet=True, figure=False, trial_fn=_row) == 0
+    rows = read_rows(tmp_path / "s")
+    seen = sorted((r["reservoir.input_bias"], r["seed"]) for r in rows)
+    assert seen == [("0.8", "0"), ("0.8", "1"), ("0.9", "0"), ("0.9", "1")]
 
 
 def test_a_trial_finished_before_a_kill_is_recorded_without_running_again(tmp_path):

@@ -1,0 +1,125 @@
+"""Sweep figures (Fig. 5a/5b): statistics, files, and the ``sweep-plot`` command."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from labrl.errors import InputError
+from labrl.sweep import register_sweep
+from labrl.sweep_plots import load_sweep, plot_sweep_dir, sweep_table
+
+PNG = b"\x89PNG\r\n\x1a\n"
+B, K = "reservoir.input_bias", "backend.dde.feedback_strength"
+COLUMNS = ["point", B, K, "seed", "status", "best_ma100", "solved_at", "mean_return"]
+COLUMNS += ["episodes", "steps", "wall_s", "run_dir", "recipe_sha", "message"]
+
+
+def fake_sweep(d: Path, values: dict | None = None, episodes: int = 1000) -> Path:
+    """A Fig. 5a-shaped sweep folder: b in 0..1.2, kappa in {0, 0.9}, 4 seeds."""
+    d.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(1)
+    bs = [f"{b / 10:.1f}" for b in range(13)]
+    with open(d / "trials.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        for b in bs:
+            for k in ("0", "0.9"):
+                for s in range(4):
+                    v = -200 + 80 * np.exp(-((float(b) - 1) ** 2) / 0.1) + 10 * float(k)
+                    v = (values or {}).get((b, k, s), v + rng.normal(0, 5))
+                    short = episodes < 100
+                    w.writerow(
+                        {
+                            "point": f"input_bias={b}_feedback_strength={k}",
+                            B: b,
+                            K: k,
+                            "seed": s,
+                            "status": "completed",
+                            "best_ma100": "" if short else v,
+                            "mean_return": v - 20,
+                            "episodes": episodes,
+                        }
+                    )
+    meta = {
+        "grid": {B: bs, K: ["0", "0.9"]},
+        "seeds": [0, 1, 2, 3],
+        "episodes": episodes,
+        "env_id": "MountainCar-v0",
+        "backend": "dde",
+        "reward_threshold": -110.0,
+    }
+    (d / "sweep.json").write_text(json.dumps(meta))
+    return d
+
+
+def append(d: Path, **row: object) -> None:
+    with open(d / "trials.csv", "a", newline="") as fh:
+        csv.DictWriter(fh, fieldnames=COLUMNS).writerow(row)
+
+
+def test_table_is_median_min_max_over_completed_trials(tmp_path):
+    values = {("1.0", "0.9", s): v for s, v in enumerate([-150.0, -120.0, -130.0, -100.0])}
+    d = fake_sweep(tmp_path / "s", values)
+    # a failed attempt of another trial and a re-run row: the newest row of a trial wins
+    append(d, point="input_bias=1.0_feedback_strength=0.9", **{B: "1.0", K: "0.9"}, seed=3,
+           status="failed", best_ma100="")  # fmt: skip
+    rows, meta = load_sweep(d)
+    assert len(rows) == 13 * 2 * 4
+    t = sweep_table(rows, B, K)
+    assert list(t) == ["0", "0.9"]
+    curve = t["0.9"]
+    assert list(curve["x_text"][:3]) == ["0.0", "0.1", "0.2"] and curve["x"][-1] == 1.2
+    i = list(curve["x_text"]).index("1.0")
+    assert curve["n"][i] == 3  # seed 3 now counts as failed
+    assert curve["median"][i] == -130.0 and curve["min"][i] == -150.0 and curve["max"][i] == -120.0
+    # transposed: Fig. 5b's layout, x = kappa, one curve per b
+    t2 = sweep_table(rows, K, B)
+    assert len(t2) == 13 and list(t2["0.5"]["x"]) == [0.0, 0.9]
+
+
+@pytest.mark.parametrize("suffix, magic", [(".png", PNG), (".svg", b"<?xml"), (".pdf", b"%PDF")])
+def test_figure_files_by_extension(tmp_path, suffix, magic):
+    d = fake_sweep(tmp_path / "s")
+    out = plot_sweep_dir(d, tmp_path / f"fig5a{suffix}")
+    data = out.read_bytes()
+    assert data[: len(magic)] == magic and len(data) > 10_000
+
+
+def test_sweep_plot_command_defaults_and_errors(tmp_path):
+    d = fake_sweep(tmp_path / "s")
+    app = typer.Typer(add_completion=False)
+    register_sweep(app)
+    runner = CliRunner()
+    res = runner.invoke(app, ["sweep-plot", str(d)])
+    assert res.exit_code == 0, res.output
+    assert (d / "sweep.png").read_bytes()[:8] == PNG
+    res = runner.invoke(
+        app, ["sweep-plot", str(d), "--x", K, "--curve", B, "--out", str(d / "b.png")]
+    )
+    assert res.exit_code == 0 and (d / "b.png").stat().st_size > 10_000
+    for args, words in [
+        (["--x", "agent.alpha"], "not a grid key"),
+        (["--out", str(d / "x.jpg")], "unsupported figure type"),
+        (["--x", B, "--curve", B], "same key"),
+    ]:
+        res = runner.invoke(app, ["sweep-plot", str(d), *args])
+        assert res.exit_code == 2 and words in res.output, res.output
+    res = runner.invoke(app, ["sweep-plot", str(tmp_path)])
+    assert res.exit_code == 2 and "no trials.csv" in res.output
+
+
+def test_short_runs_plot_the_mean_return(tmp_path):
+    d = fake_sweep(tmp_path / "s", episodes=3)
+    rows, _ = load_sweep(d)
+    with pytest.raises(InputError, match="best_ma100"):
+        from labrl.sweep_plots import plot_sweep
+
+        plot_sweep(rows, tmp_path / "x.png", B, K)
+    assert plot_sweep_dir(d).read_bytes()[:8] == PNG
