@@ -153,6 +153,14 @@ def test_encodings_decode_to_the_same_volts_and_marker_on_ch2(rm):
         v16le, pre = _volts(scope, datatype="h")
         assert pre[4] == "LSB"
         np.testing.assert_allclose(v16le, ref, atol=1e-12)
+        # unsigned encodings: codes shifted by half the range, YOFf says by how much
+        scope.write("DATa:ENCdg RPBinary;:WFMOutpre:BYT_Nr 1")
+        vu8, pre = _volts(scope, datatype="B")
+        assert pre[3] == "RP"
+        np.testing.assert_allclose(vu8, ref, atol=1e-12)
+        scope.write("DATa:ENCdg SRPbinary;:WFMOutpre:BYT_Nr 2")
+        vu16, _ = _volts(scope, datatype="H")
+        np.testing.assert_allclose(vu16, ref, atol=1e-12)
         scope.write("DATa:ENCdg ASCii;:WFMOutpre:BYT_Nr 1")
         ascii_codes = np.array(scope.query("CURVe?").split(","), dtype=int)
         np.testing.assert_array_equal(ascii_codes, raw)

@@ -332,6 +332,8 @@ class ScopeInstrument(ScpiInstrument):
             v, average = self.vertical[ch], self.acq_mode == "AVErage"
         start, n = self._transfer_range(length)
         per_code = CODES_PER_DIV * (256 if self.byt_nr == 2 else 1)
+        # unsigned (RP) codes are the signed ones shifted by half the range
+        unsigned_shift = (32768 if self.byt_nr == 2 else 128) if self.bn_fmt == "RP" else 0
         time_div = length / rate / 10
         mode = "Average mode" if average else "Sample mode"
         wfid = (
@@ -353,7 +355,7 @@ class ScopeInstrument(ScpiInstrument):
             "PT_OFF": "0",
             "YUNIT": '"V"',
             "YMULT": nr3(v.scale_v / per_code),
-            "YOFF": nr3(v.position_div * per_code),
+            "YOFF": nr3(v.position_div * per_code + unsigned_shift),
             "YZERO": nr3(v.offset_v),
         }
 
