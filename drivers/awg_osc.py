@@ -50,31 +50,29 @@ and is safe to call twice.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
-from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A, marker_bytes
+from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A
+from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.dpo72304sx import DPO72304SX
 from drivers.scpi import ConnectionLost, InstrumentTimeout
+from drivers.waveform import (
+    Layout,
+    extract_nodes,
+    find_preamble,
+    guard_samples,
+    refine_start,
+)
 from labrl.backend import ReservoirBackend
-from labrl.errors import InputError, InstrumentError, SafetyError
+from labrl.errors import InstrumentError, SafetyError
 
 log = logging.getLogger(__name__)
-
-#: Barker-13: a preamble whose autocorrelation has sidelobes of at most 1/13.
-BARKER13 = np.array([1, 1, 1, 1, 1, -1, -1, 1, 1, -1, 1, -1, 1], dtype=np.float64)
-#: Model phase offset at the operating point (Table 2's phi0, quadrature).
-QUADRATURE_RAD = -math.pi / 4
-CALIBRATION_VERSION = 1
 
 
 # ---------------------------------------------------------------------------
@@ -184,234 +182,6 @@ class Settings(_Section):
         if self.scope.signal_channel == self.scope.trigger_channel:
             raise ValueError("scope.signal_channel and scope.trigger_channel must differ")
         return self
-
-
-# ---------------------------------------------------------------------------
-# Calibration
-# ---------------------------------------------------------------------------
-@dataclass
-class Calibration:
-    """What ``labrl calibrate`` measured; stored as JSON and read by runs.
-
-    Attributes:
-        v_pi_v: MZM half-wave voltage, V (with ``amplifier_gain_db`` as assumed).
-        amplifier_gain_db: amplifier gain assumed in the fit, dB.
-        bias_phase_rad: MZM phase at zero drive; quadrature is -pi/4.
-        peak_volts: detector output at full transmission minus ``dark_volts``, V.
-        dark_volts: detector output at zero transmission, V.
-        delay_samples: scope-record index where the preamble starts, or None.
-        context: settings the delay depends on (rates, record, layout).
-        fit_rms_v: rms residual of the cos^2 fit, V.
-        created_utc, awg_idn, scope_idn: provenance.
-        levels, measured_v: the staircase (AWG units) and its mean response (V).
-    """
-
-    v_pi_v: float
-    amplifier_gain_db: float
-    bias_phase_rad: float
-    peak_volts: float
-    dark_volts: float
-    delay_samples: int | None = None
-    context: dict[str, Any] = field(default_factory=dict)
-    fit_rms_v: float | None = None
-    created_utc: str = ""
-    awg_idn: str = ""
-    scope_idn: str = ""
-    levels: list[float] = field(default_factory=list)
-    measured_v: list[float] = field(default_factory=list)
-
-    def save(self, path: str | Path) -> Path:
-        """Write as JSON (atomically: temp file, then rename)."""
-        path = Path(path)
-        data = {"version": CALIBRATION_VERSION, **asdict(self)}
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-        tmp.replace(path)
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> Calibration:
-        """Read a calibration file; errors name the file."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(
-                f"{path}: calibration file not found; run `labrl calibrate RECIPE --out {path}` "
-                "or set backend.awg_osc.calibration_file: null for nominal values"
-            ) from None
-        except (OSError, json.JSONDecodeError) as exc:
-            raise InputError(f"{path}: unreadable calibration file: {exc}") from None
-        if not isinstance(data, dict) or data.get("version") != CALIBRATION_VERSION:
-            raise InputError(f"{path}: not a version-{CALIBRATION_VERSION} labrl calibration file")
-        data.pop("version")
-        try:
-            cal = cls(**data)
-        except TypeError as exc:
-            raise InputError(f"{path}: malformed calibration file: {exc}") from None
-        if not (cal.v_pi_v > 0 and cal.peak_volts > 0):
-            raise InputError(f"{path}: calibration has non-positive v_pi_v or peak_volts")
-        return cal
-
-
-def bias_drift_rad(bias_phase_rad: float) -> float:
-    """Signed distance of a bias phase from quadrature (-pi/4), wrapped to [-pi/2, pi/2)."""
-    return (bias_phase_rad - QUADRATURE_RAD + math.pi / 2) % math.pi - math.pi / 2
-
-
-# ---------------------------------------------------------------------------
-# Waveform layout and node extraction (pure, unit-tested on synthetic traces)
-# ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Layout:
-    """Where everything sits in the AWG waveform and the scope record.
-
-    Attributes:
-        n_nodes: N.
-        awg_spn: AWG samples per node interval (10 at 25 GS/s).
-        scope_spn: scope samples per node interval (20 at 50 GS/s).
-        lead: idle AWG samples before the preamble.
-        marker_edge: AWG sample where marker 1 rises.
-        length: total AWG samples (padded to the AWG's granularity).
-        preamble_level: chip amplitude, AWG units.
-    """
-
-    n_nodes: int
-    awg_spn: int
-    scope_spn: int
-    lead: int
-    marker_edge: int
-    length: int
-    preamble_level: float
-
-    @classmethod
-    def build(
-        cls,
-        n_nodes: int,
-        awg_spn: int,
-        scope_spn: int,
-        lead: int = 32,
-        preamble_level: float = 0.35,
-        min_length: int = 1,
-        granularity: int = 1,
-    ) -> Layout:
-        """Lay out lead, preamble, data and tail; pad to ``min_length`` and ``granularity``."""
-        body = lead + (len(BARKER13) + n_nodes) * awg_spn + lead
-        length = max(body, min_length)
-        length = int(math.ceil(length / granularity) * granularity)
-        return cls(n_nodes, awg_spn, scope_spn, lead, lead // 2, length, preamble_level)
-
-    @property
-    def preamble_len(self) -> int:
-        """Preamble length, AWG samples."""
-        return len(BARKER13) * self.awg_spn
-
-    @property
-    def data_start(self) -> int:
-        """First AWG sample of node 0."""
-        return self.lead + self.preamble_len
-
-    @property
-    def data_len(self) -> int:
-        """AWG samples of the N nodes."""
-        return self.n_nodes * self.awg_spn
-
-    @property
-    def ratio(self) -> float:
-        """Scope samples per AWG sample (2 at 50 / 25 GS/s)."""
-        return self.scope_spn / self.awg_spn
-
-    def base_samples(self) -> np.ndarray:
-        """The whole waveform with zero data: lead, preamble, zeros, tail (float32)."""
-        x = np.zeros(self.length, dtype=np.float32)
-        x[self.lead : self.data_start] = np.repeat(BARKER13 * self.preamble_level, self.awg_spn)
-        return x
-
-    def markers(self) -> np.ndarray:
-        """Marker bytes: marker 1 low, rising at ``marker_edge``, high until the tail."""
-        m1 = np.zeros(self.length, dtype=bool)
-        m1[self.marker_edge : self.data_start + self.data_len] = True
-        return marker_bytes(m1)
-
-    def preamble_template(self, transfer: Any | None = None) -> np.ndarray:
-        """Expected scope trace of the preamble and half a node of lead before it, zero mean.
-
-        ``transfer(s)`` maps AWG units to detector volts; None uses the chip
-        levels themselves (for a search that must not assume the slope).
-        """
-        ctx = self.scope_spn // 2
-        chips = np.repeat(BARKER13 * self.preamble_level, self.scope_spn)
-        s = np.concatenate([np.zeros(ctx), chips])
-        t = np.asarray(transfer(s), dtype=np.float64) if transfer is not None else s
-        return t - t.mean()
-
-    @property
-    def template_offset(self) -> int:
-        """Scope samples of lead inside :meth:`preamble_template` before the preamble."""
-        return self.scope_spn // 2
-
-    @property
-    def data_offset(self) -> int:
-        """Scope samples from the preamble's start to node 0."""
-        return int(round(self.preamble_len * self.ratio))
-
-
-def find_preamble(
-    record: np.ndarray, template: np.ndarray, offset: int, signed: bool = False
-) -> tuple[int, float]:
-    """Search the whole record for the preamble; return (start index, normalised score).
-
-    The start index is where the preamble (not the template's lead) begins.
-    ``signed=False`` accepts an inverted response (bias on the other slope).
-    """
-    r = np.asarray(record, dtype=np.float64)
-    if r.size < template.size:
-        raise InstrumentError(f"record of {r.size} samples is shorter than the preamble")
-    c = np.correlate(r - r.mean(), template, mode="valid")
-    k = int(np.argmax(c if signed else np.abs(c)))
-    win = r[k : k + template.size]
-    norm = float(np.linalg.norm(template) * np.linalg.norm(win - win.mean())) or 1.0
-    return k + offset, float(c[k] / norm)
-
-
-def refine_start(
-    record: np.ndarray, template: np.ndarray, offset: int, expected: int, window: int
-) -> int:
-    """Preamble start near ``expected`` (+-``window`` samples) by correlation with ``template``.
-
-    The template has zero mean, so a window's own mean needs no removal.
-    """
-    lo = expected - offset - window
-    hi = expected - offset + window + template.size
-    if lo < 0 or hi > record.size:
-        raise InstrumentError(
-            f"preamble expected at sample {expected} +- {window} lies outside the "
-            f"{record.size}-sample record; recalibrate (labrl calibrate) or raise max_delay_ns"
-        )
-    if window == 0:
-        return expected
-    scores = sliding_window_view(record[lo:hi], template.size) @ template
-    return lo + int(np.argmax(scores)) + offset
-
-
-def extract_nodes(record: np.ndarray, start: int, n_nodes: int, spn: int, guard: int) -> np.ndarray:
-    """Mean of each node's central ``spn - 2 guard`` scope samples, from index ``start``.
-
-    Returns ``(n_nodes,)`` float64 volts.
-    """
-    stop = start + n_nodes * spn
-    if start < 0 or stop > record.size:
-        raise InstrumentError(
-            f"nodes span samples {start} to {stop} but the record has {record.size}; "
-            "raise scope.record_length or recalibrate"
-        )
-    block = record[start:stop].reshape(n_nodes, spn)
-    return block[:, guard : spn - guard].mean(axis=1)
-
-
-def guard_samples(guard_fraction: float, spn: int) -> int:
-    """Scope samples skipped at each end of a node (at least one kept)."""
-    return min(int(round(guard_fraction * spn)), (spn - 1) // 2)
 
 
 # ---------------------------------------------------------------------------

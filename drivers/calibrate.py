@@ -33,13 +33,9 @@ import numpy as np
 import typer
 from scipy.optimize import curve_fit
 
-from drivers.awg_osc import (
-    QUADRATURE_RAD,
-    AwgOscBackend,
-    Calibration,
-    bias_drift_rad,
-    find_preamble,
-)
+from drivers.awg_osc import AwgOscBackend
+from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
+from drivers.waveform import find_preamble
 from labrl.errors import Error, InstrumentError
 
 log = logging.getLogger(__name__)

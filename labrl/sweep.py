@@ -452,6 +452,88 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
     return row
 
 
+def _base_row(spec: TrialSpec) -> dict[str, Any]:
+    return {
+        "point": spec.point_id,
+        **spec.point,
+        "seed": spec.seed,
+        "run_dir": spec.run_dir,
+        "recipe_sha": spec.recipe_sha,
+    }
+
+
+def run_trials_lockstep(specs: list[TrialSpec]) -> list[dict[str, Any]]:
+    """Run several seeds of one grid point together (:func:`labrl.lockstep.train_many`).
+
+    Each trial sees exactly what it would see alone (same episodes.csv but
+    ``wall_s``); the reservoirs of all trials answer in one batched call per
+    step. Lockstep trials do not resume: a trial directory left by a killed
+    attempt starts over, except one that had already completed.
+
+    Returns:
+        one trials.csv row per spec (``wall_s``: the group's time, shared).
+    """
+    t0 = time.perf_counter()
+    rows = [_base_row(s) for s in specs]
+    try:
+        from labrl.lockstep import train_many
+        from labrl.loop import reward_threshold
+        from labrl.plots import plot_rewards
+        from labrl.runs import RunDirectory
+
+        recipes = [load_recipe(s.recipe, s.overrides) for s in specs]
+        todo, dirs = [], []
+        for i, (spec, rec) in enumerate(zip(specs, recipes, strict=True)):
+            rd = RunDirectory(Path(spec.run_dir))
+            summary = rd.read_summary()
+            if (
+                not spec.fresh
+                and summary.get("status") == "completed"
+                and summary.get("episodes") == rec.run.episodes
+                and rd.recipe_path.is_file()
+                and rd.recipe_path.read_text() == rec.to_yaml()
+            ):
+                continue  # finished before the sweep was killed
+            if rd.path.exists():
+                shutil.rmtree(rd.path)
+            (rd.path / "checkpoints").mkdir(parents=True)
+            (rd.path / "state").mkdir()
+            todo.append(i)
+            dirs.append(rd)
+        if todo:
+            train_many(recipes[todo[0]], [specs[i].seed for i in todo], dirs)
+        threshold = reward_threshold(recipes[0].env.id)
+        for i, spec in enumerate(specs):
+            rd = RunDirectory(Path(spec.run_dir))
+            summary = rd.read_summary()
+            episodes = rd.read_episodes()
+            returns = rd.returns()
+            if i in todo and returns.size:
+                plot_rewards(
+                    [(rd.path.name, returns)],
+                    rd.plot_path,
+                    title=f"{recipes[i].env.id} on {recipes[i].backend.kind} ({rd.path.name})",
+                    threshold=threshold,
+                )
+            status = summary.get("status", "failed")
+            rows[i].update(
+                status=status,
+                best_ma100=summary.get("best_ma100"),
+                solved_at=summary.get("solved_at"),
+                mean_return=summary.get("mean_return"),
+                episodes=summary.get("episodes", len(episodes)),
+                steps=int(episodes[-1]["total_steps"]) if episodes else 0,
+                message=None if status == "completed" else "the readout weights became NaN/inf",
+            )
+    except Exception as exc:  # recorded, never raised
+        for r in rows:
+            r.update(status="failed", message=f"{type(exc).__name__}: {exc}")
+    wall = round(time.perf_counter() - t0, 3)
+    for r in rows:
+        r["wall_s"] = wall
+    return rows
+
+
 # -- trials.csv -------------------------------------------------------------------------
 class TrialsFile:
     """DIR/trials.csv: rows appended and flushed as trials finish."""
@@ -580,35 +662,55 @@ def _record(trials: TrialsFile, plan: SweepPlan, row: dict[str, Any]) -> bool:
     return row.get("status") == "completed"
 
 
-def _run_sequential(
-    todo: list[TrialSpec],
-    trials: TrialsFile,
-    plan: SweepPlan,
-    progress: SweepProgress,
-    trial_fn: Callable[[TrialSpec], dict[str, Any]],
-) -> bool:
-    """One trial at a time in this process. Returns True if interrupted."""
+Task = tuple[Callable[..., Any], Any, list[TrialSpec]]
+
+
+def _tasks(
+    todo: list[TrialSpec], lockstep: int, trial_fn: Callable[[TrialSpec], dict[str, Any]]
+) -> list[Task]:
+    """One task per trial, or per group of up to ``lockstep`` seeds of one grid point."""
+    if lockstep <= 1:
+        return [(trial_fn, spec, [spec]) for spec in todo]
+    by_point: dict[str, list[TrialSpec]] = {}
     for spec in todo:
-        progress.set_running(1)
-        row = trial_fn(spec)
+        by_point.setdefault(spec.point_id, []).append(spec)
+    tasks: list[Task] = []
+    for group in by_point.values():
+        for i in range(0, len(group), lockstep):
+            chunk = group[i : i + lockstep]
+            tasks.append((run_trials_lockstep, chunk, chunk))
+    return tasks
+
+
+def _rows_of(result: Any) -> list[dict[str, Any]]:
+    return list(result) if isinstance(result, list) else [result]
+
+
+def _run_sequential(
+    tasks: list[Task], trials: TrialsFile, plan: SweepPlan, progress: SweepProgress
+) -> bool:
+    """One task at a time in this process. Returns True if interrupted."""
+    for fn, arg, specs in tasks:
+        progress.set_running(len(specs))
+        rows = _rows_of(fn(arg))
         progress.set_running(0)
-        if row.get("status") == "interrupted":
+        if any(r.get("status") == "interrupted" for r in rows):
             return True  # not recorded: the trial resumes on the next run
-        progress.finished(_record(trials, plan, row))
+        for row in rows:
+            progress.finished(_record(trials, plan, row))
     return False
 
 
 def _run_dask(
-    todo: list[TrialSpec],
+    tasks: list[Task],
     trials: TrialsFile,
     plan: SweepPlan,
     progress: SweepProgress,
-    trial_fn: Callable[[TrialSpec], dict[str, Any]],
     scheduler: str | None,
     workers: int,
     retries: int,
 ) -> None:
-    """Trials on a Dask cluster, collected as they finish."""
+    """Tasks on a Dask cluster, collected as they finish."""
     import dask
     from distributed import Client, LocalCluster, as_completed
 
@@ -630,12 +732,11 @@ def _run_dask(
                 raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
     futures = []
     try:
-        by_key = {}
-        for spec in todo:
-            fut = client.submit(
-                trial_fn, spec, key=f"labrl-trial-{spec.name}-{time.time_ns()}", retries=retries
-            )
-            by_key[fut.key] = spec
+        by_key: dict[str, list[TrialSpec]] = {}
+        for fn, arg, specs in tasks:
+            key = f"labrl-trial-{specs[0].name}-{len(specs)}-{time.time_ns()}"
+            fut = client.submit(fn, arg, key=key, retries=retries)
+            by_key[fut.key] = specs
             futures.append(fut)
         mine = set(by_key)
         ac = as_completed(futures, with_results=False)
@@ -643,26 +744,27 @@ def _run_dask(
         while not ac.is_empty():
             batch = ac.next_batch(block=False)
             for fut in batch:
-                spec = by_key[fut.key]
+                specs = by_key[fut.key]
                 try:
-                    row = fut.result()
+                    rows = _rows_of(fut.result())
                 except Exception as exc:  # KilledWorker after the retries, or unpicklable
-                    row = {
-                        "point": spec.point_id,
-                        **spec.point,
-                        "seed": spec.seed,
-                        "run_dir": spec.run_dir,
-                        "recipe_sha": spec.recipe_sha,
-                        "status": "failed",
-                        "message": f"{type(exc).__name__}: {exc}",
-                    }
-                progress.finished(_record(trials, plan, row))
+                    message = f"{type(exc).__name__}: {exc}"
+                    rows = [{**_base_row(s), "status": "failed", "message": message} for s in specs]
+                for row in rows:
+                    progress.finished(_record(trials, plan, row))
                 fut.release()
             now = time.monotonic()
             if now - last_poll > 0.5:
                 with contextlib.suppress(Exception):  # the display must not stop a sweep
-                    busy = client.processing()
-                    progress.set_running(sum(1 for ks in busy.values() for k in ks if k in mine))
+                    # processing() lists the tasks handed to a worker, queued ones included;
+                    # a worker runs as many at a time as it has threads.
+                    busy, threads = client.processing(), client.nthreads()
+                    progress.set_running(
+                        sum(
+                            min(sum(len(by_key[k]) for k in ks if k in mine), threads.get(w, 1))
+                            for w, ks in busy.items()
+                        )
+                    )
                 last_poll = now
             if not batch:
                 time.sleep(0.1)
@@ -675,6 +777,25 @@ def _run_dask(
             cluster.close()
 
 
+def _lock(out: Path) -> Any:
+    """Hold DIR/.sweep.lock (released when the process ends): one sweep per folder.
+
+    Raises:
+        InputError: another ``labrl sweep`` holds it.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        return None
+    fh = open(out / ".sweep.lock", "w")  # noqa: SIM115 - held for the whole sweep
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise InputError(f"--out {out}: another labrl sweep is running there") from None
+    return fh
+
+
 def run_sweep(
     plan: SweepPlan,
     scheduler: str | None = None,
@@ -683,8 +804,12 @@ def run_sweep(
     quiet: bool = False,
     figure: bool = True,
     trial_fn: Callable[[TrialSpec], dict[str, Any]] = run_trial,
+    lockstep: int = 1,
 ) -> int:
     """Run the trials of ``plan`` still to do, record them, draw DIR/sweep.png.
+
+    ``lockstep`` > 1 runs up to that many seeds of a grid point as one task
+    (:func:`run_trials_lockstep`); ``trial_fn`` runs one trial otherwise.
 
     Returns:
         0 all trials completed, 1 some failed, 130 interrupted.
@@ -694,28 +819,50 @@ def run_sweep(
     from labrl.cli import sigterm_as_interrupt
     from labrl.runs import atomic_write_text
 
+    if lockstep > 1:
+        if plan.sequential:
+            raise InputError("--lockstep: instrument backends run one trial at a time")
+        if plan.recipe.agent.update != "sequential":
+            raise InputError("--lockstep: needs agent.update=sequential")
+    if not (plan.sequential or workers == 0):
+        import importlib.util
+
+        if importlib.util.find_spec("distributed") is None:
+            raise InputError(
+                "labrl sweep runs trials on Dask: pip install 'labrl[sweep]' "
+                "(or --workers 0 for one trial at a time in this process)"
+            )
     out = plan.out
     try:
         (out / "trials").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"--out {out}: cannot create the sweep folder: {exc}") from None
+    lock = _lock(out)
     trials = TrialsFile(out / TRIALS_FILE, plan.columns)
-    todo, done = _todo(plan, trials.read())
+    try:
+        todo, done = _todo(plan, trials.read())
+    except InputError:
+        if lock is not None:
+            lock.close()
+        raise
     atomic_write_text(out / SWEEP_FILE, json.dumps(plan.meta, indent=2, default=str) + "\n")
     sequential = plan.sequential or workers == 0
     if workers is None:
         workers = os.cpu_count() or 1
+    tasks = _tasks(todo, lockstep, trial_fn)
     interrupted = False
     with sigterm_as_interrupt(), SweepProgress(len(plan.trials), done, quiet) as progress:
         try:
             if not todo:
                 pass
             elif sequential:
-                interrupted = _run_sequential(todo, trials, plan, progress, trial_fn)
+                interrupted = _run_sequential(tasks, trials, plan, progress)
             else:
-                _run_dask(todo, trials, plan, progress, trial_fn, scheduler, workers, retries)
+                _run_dask(tasks, trials, plan, progress, scheduler, workers, retries)
         except KeyboardInterrupt:
             interrupted = True
+    if lock is not None:
+        lock.close()
     rows = trials.read()
     latest: dict[tuple[str, str], str] = {}
     for r in rows:
@@ -784,6 +931,12 @@ def register_sweep(app: typer.Typer) -> None:
         retries: Annotated[
             int, typer.Option(min=0, help="runs again a trial whose worker died, this often")
         ] = 2,
+        lockstep: Annotated[
+            int,
+            typer.Option(
+                min=1, help="train up to K seeds of a grid point together in one task (train_many)"
+            ),
+        ] = 1,
         set_: Annotated[
             list[str] | None,
             typer.Option("--set", help="override one recipe key for every trial"),
@@ -794,7 +947,7 @@ def register_sweep(app: typer.Typer) -> None:
         if scheduler is not None and workers is not None:
             raise InputError("--workers sizes a local cluster; give it or --scheduler, not both")
         plan = plan_sweep(recipe, grid or [], out, trials, seeds, set_ or [], episodes)
-        code = run_sweep(plan, scheduler, workers, retries, quiet)
+        code = run_sweep(plan, scheduler, workers, retries, quiet, lockstep=lockstep)
         raise typer.Exit(code)
 
     @app.command("sweep-plot")
@@ -833,6 +986,7 @@ __all__ = [
     "register_sweep",
     "run_sweep",
     "run_trial",
+    "run_trials_lockstep",
 ]
 
 

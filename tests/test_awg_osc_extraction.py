@@ -7,18 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from drivers.awg_osc import (
+from drivers.awg_osc import Settings
+from drivers.calibrate import fit_transfer
+from drivers.calibration import Calibration, bias_drift_rad
+from drivers.waveform import (
     BARKER13,
-    Calibration,
     Layout,
-    Settings,
-    bias_drift_rad,
     extract_nodes,
     find_preamble,
     guard_samples,
     refine_start,
 )
-from drivers.calibrate import fit_transfer
 from labrl.errors import InputError, InstrumentError
 from labrl.recipe import ReservoirSection
 

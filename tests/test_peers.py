@@ -198,3 +198,33 @@ def test_importing_peers_needs_no_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_render_rewrites_tables_and_figure_from_the_json(tmp_path):
+    results = [run("labrl-sim", s, _solves_at(5 * s)) for s in range(2)]
+    results += [run("ppo", s, _solves_at(50), params=9155) for s in range(2)]
+    doc = {
+        "command": "python benchmarks/peers.py --task CartPole-v0",
+        "task": "CartPole-v0",
+        "seeds": [0, 1],
+        "methods": ["labrl-sim", "ppo"],
+        "started_utc": "2026-01-01T00:00:00+00:00",
+        "finished_utc": "2026-01-01T00:10:00+00:00",
+        "loadavg_start": "0.10 0.20 0.30 1/100 1",
+        "loadavg_end": "0.40 0.50 0.60 1/100 2",
+        "threads": 1,
+        "skipped": {"labrl-dde": "test"},
+        "runs": [r.to_json(195.0) for r in results],
+    }
+    path = tmp_path / "peers_CartPole-v0.json"
+    path.write_text(json.dumps(doc))
+    assert peers.main(["--render", str(path)]) == 0
+    md = (tmp_path / "peers_CartPole-v0.md").read_text()
+    assert md.startswith("Command: `python benchmarks/peers.py --task CartPole-v0`")
+    assert "`0.10 0.20 0.30 1/100 1`" in md and "Skipped labrl-dde: test" in md
+    assert "| labrl-sim | 2/2 |" in md and "| ppo | 2/2 |" in md
+    again = json.loads(path.read_text())
+    assert again["summary"]["ppo"]["solved"] == 2
+    back = [peers.RunResult.from_json(d) for d in again["runs"]]
+    np.testing.assert_array_equal(back[1].curve.returns, results[1].curve.returns)
+    assert (tmp_path / "return_vs_wall_CartPole-v0.png").exists()

@@ -283,6 +283,43 @@ def test_a_trial_finished_before_a_kill_is_recorded_without_running_again(tmp_pa
     assert episodes.stat().st_mtime_ns == stamp
 
 
+def test_lockstep_trials_equal_trials_run_alone(tmp_path):
+    def episodes(out: Path) -> dict[str, list[dict[str, str]]]:
+        table = {}
+        for r in read_rows(out):
+            with open(out / r["run_dir"] / "episodes.csv", newline="") as fh:
+                rows = [{k: v for k, v in e.items() if k != "wall_s"} for e in csv.DictReader(fh)]
+            table[r["run_dir"]] = rows
+        return table
+
+    sets = [*TINY_SETS, "agent.learn_start=40"]  # learning starts within the 4 episodes
+    grid = ["reservoir.input_bias=0.8"]
+    alone = plan_sweep(None, grid, tmp_path / "alone", trials=3, sets=sets, episodes=4)
+    together = plan_sweep(None, grid, tmp_path / "lockstep", trials=3, sets=sets, episodes=4)
+    assert run_sweep(alone, workers=0, quiet=True, figure=False) == 0
+    assert run_sweep(together, workers=0, quiet=True, figure=False, lockstep=3) == 0
+    a, b = episodes(tmp_path / "alone"), episodes(tmp_path / "lockstep")
+    assert len(a) == 3 and a == b
+    assert all((tmp_path / "lockstep" / d / "rewards.png").is_file() for d in b)
+    # lockstep needs a simulated backend
+    awg = plan_sweep(LAB_CONFIGS / "cartpole_awg_osc.yaml", [], tmp_path / "awg", trials=2)
+    with pytest.raises(InputError, match="--lockstep"):
+        run_sweep(awg, quiet=True, lockstep=2)
+    assert not (tmp_path / "awg").exists()
+
+
+def test_one_sweep_per_folder(tmp_path):
+    import fcntl
+
+    plan = plan_sweep(None, [], tmp_path / "s", trials=1, sets=TINY_SETS, episodes=3)
+    (tmp_path / "s").mkdir()
+    with open(tmp_path / "s" / ".sweep.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running sweep holds it
+        with pytest.raises(InputError, match="another labrl sweep"):
+            run_sweep(plan, workers=0, quiet=True)
+    assert not (tmp_path / "s" / "trials.csv").exists()
+
+
 def test_interrupted_sweep_exits_130_and_records_nothing(tmp_path):
     plan = plan_sweep(None, [], tmp_path / "s", trials=2, sets=TINY_SETS, episodes=3)
 
