@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from labrl.replay import ReplayMemory
-from labrl.update_kernel import all_finite, mean_update, sequential_kernel
+from labrl.update_kernel import all_finite, mean_update, sequential_update_many
 
 
 def epsilon_at(episode: int, epsilon_min: float, decay: float) -> float:
@@ -50,7 +50,7 @@ class LinearQAgent:
         self.rng = rng
         self.update_rule = update
         self._scratch = np.zeros_like(self.weights)
-        self._sequential = sequential_kernel(self.n_actions)
+        self._one = np.zeros(1, dtype=np.int64)
 
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . v for every action."""
@@ -65,19 +65,17 @@ class LinearQAgent:
     def learn(self, memory: ReplayMemory, batch: int) -> bool:
         """One minibatch of Eq. (4) from ``memory``; False if the weights diverged."""
         index = memory.sample_indices(self.rng, batch)
-        args = (
-            self.weights,
-            memory.v,
-            memory.action,
-            memory.reward,
-            memory.v_next,
-            memory.terminated,
-            index,
-            self.alpha,
-            self.gamma,
-        )
         if self.update_rule == "sequential":
-            self._sequential(*args)
+            # the same compiled call as lockstep trials (labrl.lockstep) use, with
+            # one trial, so a trial learns bit for bit alike alone or in lockstep
+            sequential_update_many(
+                self.weights[None], memory.v[None], memory.action[None], memory.reward[None],
+                memory.v_next[None], memory.terminated[None], index[None], self._one,
+                self.alpha, self.gamma,
+            )  # fmt: skip
         else:
-            mean_update(*args, self._scratch)
+            mean_update(
+                self.weights, memory.v, memory.action, memory.reward, memory.v_next,
+                memory.terminated, index, self.alpha, self.gamma, self._scratch,
+            )  # fmt: skip
         return all_finite(self.weights)

@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
@@ -153,7 +154,17 @@ def _finish(run_dir: Any, recipe: Recipe, status: str, **extra: Any) -> dict[str
     return summary
 
 
-def execute(
+@dataclass
+class Outcome:
+    """How a run ended: exit code, summary status, the message to report, its directory."""
+
+    code: int
+    status: str
+    message: str | None
+    run_dir: Any
+
+
+def run_with_cleanup(
     recipe: Recipe,
     out: Path,
     quiet: bool,
@@ -163,13 +174,14 @@ def execute(
     meta: dict[str, Any] | None = None,
     done: int = 0,
     total: int | None = None,
-) -> int:
+) -> Outcome:
     """Open the backend, make the run directory, run ``body``, and clean up on every path.
 
     The backend is opened before the run directory exists, so an instrument
     that cannot be reached leaves nothing behind. Whatever happens next
     (end, exception, Ctrl-C, SIGTERM) the backend is closed first (outputs
-    off), then summary.json and rewards.png are written. Returns the exit code.
+    off), then summary.json and rewards.png are written. Prints nothing but
+    the progress display; :func:`execute` reports the outcome.
     """
     from labrl.loop import make_env
     from labrl.runs import RunDirectory
@@ -207,19 +219,27 @@ def execute(
             finally:
                 if run_dir is not None:
                     _finish(run_dir, recipe, status)
-    if message:
+    return Outcome(code, status, message, run_dir)
+
+
+def execute(recipe: Recipe, out: Path, quiet: bool, body: Callable[..., Any], **kw: Any) -> int:
+    """:func:`run_with_cleanup`, then report the message and the summary; returns the exit code."""
+    outcome = run_with_cleanup(recipe, out, quiet, body, **kw)
+    run_dir = outcome.run_dir
+    if outcome.message:
         where = f" ({run_dir.path})" if run_dir is not None else ""
-        err_console.print(f"[bold red]labrl:[/] {message}{where}", highlight=False, soft_wrap=True)
-    if run_dir is not None:
+        err_console.print(
+            f"[bold red]labrl:[/] {outcome.message}{where}", highlight=False, soft_wrap=True
+        )
+    if run_dir is not None and (not quiet or outcome.code == 0):
         summary = run_dir.read_summary()
-        if not quiet or code == 0:
-            console.print(
-                f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
-                f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}",
-                highlight=False,
-                soft_wrap=True,
-            )
-    return code
+        console.print(
+            f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
+            f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}",
+            highlight=False,
+            soft_wrap=True,
+        )
+    return outcome.code
 
 
 # -- commands -------------------------------------------------------------------
@@ -406,6 +426,15 @@ def _register_unavailable(name: str, reason: str) -> None:
 
 
 _load_plugin_commands()
+
+
+def _register_core_commands() -> None:
+    from labrl.sweep import register_sweep  # imports this module: register after it is built
+
+    register_sweep(app)
+
+
+_register_core_commands()
 
 
 def main() -> None:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
-import io
 import itertools
 import json
 import re
@@ -382,14 +381,6 @@ def _prepare_run_dir(rec: Recipe, path: Path, fresh: bool) -> tuple[Any, bool, i
     return rd, False, 0
 
 
-def _last_message(stderr_text: str) -> str | None:
-    lines = [ln.strip() for ln in stderr_text.splitlines() if ln.strip()]
-    for ln in reversed(lines):
-        if ln.startswith("labrl:") and ln != "labrl: interrupted":
-            return ln.removeprefix("labrl:").removeprefix(" error:").strip()
-    return lines[-1] if lines else None
-
-
 def run_trial(spec: TrialSpec) -> dict[str, Any]:
     """Run one trial as ``labrl run`` would, in its own run directory; never raises.
 
@@ -412,7 +403,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
         "recipe_sha": spec.recipe_sha,
     }
     try:
-        from labrl.cli import execute
+        from labrl.cli import run_with_cleanup
         from labrl.loop import train
 
         rec = load_recipe(spec.recipe, spec.overrides)
@@ -425,14 +416,8 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
             def body(be: Any, run_dir: Any, progress: Callable[[dict], None]) -> dict:
                 return train(rec, be, run_dir, on_episode=progress, resume=resume)
 
-            # execute() reports on stdout/stderr; keep that out of the worker's log
-            # and the sweep's display, and keep its message for the row.
-            out, err = io.StringIO(), io.StringIO()
-            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-                code = execute(rec, rd.path.parent, True, body, run_dir=rd, done=done)
-            message = _last_message(err.getvalue()) if code else None
-            if message:
-                message = message.removesuffix(f" ({rd.path})")
+            outcome = run_with_cleanup(rec, rd.path.parent, True, body, run_dir=rd, done=done)
+            code, message = outcome.code, outcome.message
             summary = rd.read_summary()
         episodes = rd.read_episodes()
         row.update(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from labrl.backend import get_backend
 from labrl.lockstep import train_many, trial_recipe
@@ -35,9 +36,16 @@ def test_batch_kernel_is_bitwise_the_single_kernel():
         assert np.array_equal(many[i], one), i
 
 
-def test_train_many_equals_each_seed_alone(tmp_path):
-    recipe = load_recipe(None, ["run.episodes=25", "run.state_interval_s=0"])
+MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "run.episodes=12"]
+
+
+@pytest.mark.parametrize(
+    "overrides", [["run.episodes=25"], MOUNTAINCAR], ids=["cartpole-2-actions", "mountaincar-3"]
+)
+def test_train_many_equals_each_seed_alone(tmp_path, overrides):
+    recipe = load_recipe(None, [*overrides, "run.state_interval_s=0"])
     seeds = [0, 5, 9]
+    last = recipe.run.episodes
     dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
     summaries = train_many(recipe, seeds, dirs)
     assert [s["status"] for s in summaries] == ["completed"] * 3
@@ -49,10 +57,10 @@ def test_train_many_equals_each_seed_alone(tmp_path):
         train(r, be, alone)
         be.close()
         assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
-        assert np.array_equal(d.load_checkpoint(25)[1], alone.load_checkpoint(25)[1])
-        assert d.read_summary()["episodes"] == 25
+        assert np.array_equal(d.load_checkpoint(last)[1], alone.load_checkpoint(last)[1])
+        assert d.read_summary()["episodes"] == last
     # the trials differ from each other (different seeds)
-    assert without_timing(dirs[0].read_episodes()) != without_timing(dirs[1].read_episodes())
+    assert not np.array_equal(dirs[0].load_checkpoint(last)[1], dirs[1].load_checkpoint(last)[1])
 
 
 def test_a_diverging_trial_stops_alone(tmp_path):
