@@ -247,6 +247,15 @@ class RunResult:
             "error": self.error,
         }
 
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> RunResult:
+        curve = Curve(
+            np.array(d["returns"], dtype=np.float64),
+            np.array(d["steps_cum"], dtype=np.int64),
+            np.array(d["wall_cum_s"], dtype=np.float64),
+        )
+        return cls(d["method"], d["seed"], curve, d["params"], d["budget"], d["extra"], d["error"])
+
 
 # -- medians with unsolved runs ------------------------------------------------
 
@@ -333,9 +342,8 @@ def summarise(
             "steps_per_s": float(np.median(thr)) if thr else math.nan,
             "best_ma100": [
                 float(moving_average(r.curve.returns).max())
-                if len(r.curve.returns) >= WINDOW
-                else math.nan
                 for r in good
+                if len(r.curve.returns) >= WINDOW
             ],
         }
     return out
@@ -351,17 +359,19 @@ def markdown_tables(summary: dict[str, dict[str, Any]]) -> str:
     """The result table (median [min-max of solved seeds]) and the labrl / peer ratio table."""
     lines = [
         "| method | solved | episodes to solve | env steps to solve | wall s to solve "
-        "| trained params | env steps/s | budget |",
-        "|---|---|---|---|---|---|---|---|",
+        "| best MA100 | trained params | env steps/s | budget |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for m, s in summary.items():
         failed = f" ({s['failed']} failed)" if s["failed"] else ""
+        best = s["best_ma100"]
+        best_text = f"{np.median(best):.1f} [{min(best):.1f}-{max(best):.1f}]" if best else "n/a"
         lines.append(
             f"| {m} | {s['solved']}/{s['seeds']}{failed} "
             f"| {s['episodes'].text()}{_range(s['episodes'], 0)} "
             f"| {s['steps'].text()}{_range(s['steps'], 0)} "
             f"| {s['wall_s'].text(1)}{_range(s['wall_s'], 1)} "
-            f"| {s['params']:,} | {s['steps_per_s']:,.0f} | {s['budget']} |"
+            f"| {best_text} | {s['params']:,} | {s['steps_per_s']:,.0f} | {s['budget']} |"
         )
     mine = [m for m in summary if m.startswith("labrl")]
     peers = [m for m in summary if not m.startswith("labrl")]
@@ -701,12 +711,51 @@ def machine() -> dict[str, Any]:
     }
 
 
+# -- outputs -------------------------------------------------------------------
+
+
+def write_outputs(doc: dict[str, Any], out: Path, suffix: str = "") -> str:
+    """Write peers_<task>.json/.md and the figure from a run document; return the tables."""
+    task = TASKS[doc["task"]]
+    results = [RunResult.from_json(d) for d in doc["runs"]]
+    methods = doc.get("methods") or list(dict.fromkeys(r.method for r in results))
+    summary = summarise(results, task.threshold, methods)
+    doc["summary"] = {
+        m: {k: (v.__dict__ if isinstance(v, Stat) else v) for k, v in s.items()}
+        for m, s in summary.items()
+    }
+    tables = markdown_tables(summary)
+    started = dt.datetime.fromisoformat(doc["started_utc"])
+    finished = dt.datetime.fromisoformat(doc["finished_utc"])
+    load_start, load_end = doc["loadavg_start"], doc["loadavg_end"]
+    header = (
+        f"Task {task.env_id}, seeds {' '.join(map(str, doc['seeds']))}, "
+        f"started {started:%Y-%m-%d %H:%M} UTC, finished {finished:%H:%M} UTC; "
+        f"/proc/loadavg at start `{load_start}`, at end `{load_end}`; "
+        f"{doc['threads']} math thread(s) per run, one run at a time.\n"
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"peers_{task.env_id}{suffix}.md").write_text(
+        f"Command: `{doc['command']}`\n\n{header}\n{tables}"
+        + "".join(f"\nSkipped {m}: {why}\n" for m, why in doc["skipped"].items())
+    )
+    (out / f"peers_{task.env_id}{suffix}.json").write_text(json.dumps(doc, separators=(",", ":")))
+    plot(
+        results,
+        task,
+        out / f"return_vs_wall_{task.env_id}{suffix}.png",
+        f"{started:%Y-%m-%d %H:%M} UTC, loadavg {load_start.split()[0]} -> "
+        f"{load_end.split()[0]} (2 cores)",
+    )
+    return header + "\n" + tables
+
+
 # -- main ----------------------------------------------------------------------
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", choices=sorted(TASKS), required=True)
+    p.add_argument("--task", choices=sorted(TASKS), default=None, help="required unless --render")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 3 4")
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks"))
     p.add_argument(
@@ -733,6 +782,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="smoke test: seed 0, 110 (CartPole) / 5 (MountainCar) labrl episodes, "
         "4,096 peer steps; files get a _quick suffix",
     )
+    p.add_argument(
+        "--render",
+        type=Path,
+        default=None,
+        help="rewrite the tables and figure of a peers_<task>.json (beside it) without running",
+    )
     p.add_argument("--worker", choices=PEERS, default=None, help=argparse.SUPPRESS)
     p.add_argument("--result", type=Path, default=None, help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -740,6 +795,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.render:
+        doc = json.loads(args.render.read_text())
+        name = args.render.stem.removeprefix(f"peers_{doc['task']}")
+        print(write_outputs(doc, args.render.parent, name))
+        return 0
+    if args.task is None:
+        raise SystemExit("peers.py: --task is required (or --render FILE)")
     task = TASKS[args.task]
     if args.worker:
         d = peer_worker(args.worker, task, args.seeds[0], args.peer_steps, args.full_budget)
@@ -814,50 +876,23 @@ def main(argv: list[str] | None = None) -> int:
     finished = dt.datetime.now(dt.timezone.utc)
     load_end = loadavg()
 
-    summary = summarise(results, task.threshold, methods)
-    tables = markdown_tables(summary)
-    header = (
-        f"Task {task.env_id}, seeds {' '.join(map(str, seeds))}, "
-        f"started {started:%Y-%m-%d %H:%M} UTC, finished {finished:%H:%M} UTC; "
-        f"/proc/loadavg at start `{load_start}`, at end `{load_end}`; "
-        f"{args.threads} math thread(s) per run, one run at a time.\n"
-    )
-    (args.out / f"peers_{task.env_id}{suffix}.md").write_text(
-        f"Command: `{command}`\n\n{header}\n{tables}"
-        + "".join(f"\nSkipped {m}: {why}\n" for m, why in skipped.items())
-    )
-    (args.out / f"peers_{task.env_id}{suffix}.json").write_text(
-        json.dumps(
-            {
-                "command": command,
-                "task": task.env_id,
-                "threshold": task.threshold,
-                "window": WINDOW,
-                "seeds": seeds,
-                "started_utc": started.isoformat(timespec="seconds"),
-                "finished_utc": finished.isoformat(timespec="seconds"),
-                "loadavg_start": load_start,
-                "loadavg_end": load_end,
-                "threads": args.threads,
-                "machine": machine(),
-                "skipped": skipped,
-                "summary": {
-                    m: {k: (v.__dict__ if isinstance(v, Stat) else v) for k, v in s.items()}
-                    for m, s in summary.items()
-                },
-                "runs": [r.to_json(task.threshold) for r in results],
-            },
-            indent=1,
-        )
-    )
-    plot(
-        results,
-        task,
-        args.out / f"return_vs_wall_{task.env_id}{suffix}.png",
-        f"{started:%Y-%m-%d %H:%M} UTC, loadavg {load_start.split()[0]} -> "
-        f"{load_end.split()[0]} (2 cores)",
-    )
-    print(header + "\n" + tables)
+    doc = {
+        "command": command,
+        "task": task.env_id,
+        "threshold": task.threshold,
+        "window": WINDOW,
+        "seeds": seeds,
+        "methods": methods,
+        "started_utc": started.isoformat(timespec="seconds"),
+        "finished_utc": finished.isoformat(timespec="seconds"),
+        "loadavg_start": load_start,
+        "loadavg_end": load_end,
+        "threads": args.threads,
+        "machine": machine(),
+        "skipped": skipped,
+        "runs": [r.to_json(task.threshold) for r in results],
+    }
+    print(write_outputs(doc, args.out, suffix))
     return 1 if any(r.error for r in results) else 0
 
 

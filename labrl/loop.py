@@ -138,7 +138,14 @@ def play_episode(
     """
     obs, _ = env.reset(seed=reset_seed)
     backend.reset()
-    encode, respond, act, step = encoder.encode, backend.respond, agent.act, env.step
+    encode, act, step = encoder.encode, agent.act, env.step
+    f32 = np.float32
+
+    def respond(u: np.ndarray) -> np.ndarray:
+        # node states are float32 from here on (the replay memory's and the
+        # readout's type), whatever the backend returns
+        return np.asarray(backend.respond(u), dtype=f32)
+
     v = respond(encode(obs))
     steps, reward_sum = 0, 0.0
     while True:
