@@ -336,6 +336,13 @@ class DdeBackend(ReservoirBackend):
             self._batch = self._rest(n_res)
         return self._advance(self._batch, np.ascontiguousarray(U.T)).T.copy()
 
+    @classmethod
+    def lockstep(cls, recipe: Any, rngs: list[np.random.Generator]) -> Any:
+        """T reservoirs of one recipe in one compiled call (:mod:`sim_backend.dde_lockstep`)."""
+        from sim_backend.dde_lockstep import DdeLockstep
+
+        return DdeLockstep(recipe, rngs)
+
     def describe(self) -> dict[str, Any]:
         """Identity, settings and the physics derived from them."""
         d = super().describe()

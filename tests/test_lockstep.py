@@ -11,6 +11,7 @@ from labrl.loop import Seeds, train
 from labrl.recipe import load_recipe
 from labrl.runs import RunDirectory
 from labrl.update_kernel import sequential_update_2, sequential_update_many
+from tests.conftest import LAB_CONFIGS
 
 
 def without_timing(rows):
@@ -68,3 +69,31 @@ def test_a_diverging_trial_stops_alone(tmp_path):
     dirs = [RunDirectory.create(tmp_path, f"s{s}") for s in (0, 1)]
     summaries = train_many(recipe, [0, 1], dirs)
     assert {s["status"] for s in summaries} == {"diverged"}
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [[], ["backend.dde.noise_strength=1e-6", "backend.dde.reset_mode=rest"]],
+    ids=["keep", "noisy-rest"],
+)
+def test_dde_lockstep_equals_each_seed_alone(tmp_path, extra):
+    recipe = load_recipe(
+        str(LAB_CONFIGS / "mountaincar_dde.yaml"),
+        ["run.episodes=3", "run.state_interval_s=0", "agent.batch=32", *extra],
+    )
+    seeds = [0, 1]
+    dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
+    train_many(recipe, seeds, dirs)
+    for s, d in zip(seeds, dirs, strict=True):
+        r = trial_recipe(recipe, s)
+        alone = RunDirectory.create(tmp_path / "alone", f"s{s}")
+        be = get_backend("dde").from_recipe(r, Seeds(s).backend())
+        be.open()
+        train(r, be, alone)
+        assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
+        assert np.array_equal(d.load_checkpoint(3)[1], alone.load_checkpoint(3)[1])
+        # the saved state resumes as a single run would
+        state = d.load_state()["backend"]
+        ref = be.get_state()
+        assert np.array_equal(state["single"]["x_history"], ref["single"]["x_history"])
+        assert np.array_equal(state["single"]["y"], ref["single"]["y"])
