@@ -144,3 +144,54 @@ def core_figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     if backend is not None:
         return {}
     return {"agent.update_us": agent_update_figure(quick)}
+
+
+def lockstep_throughput(
+    overrides: list[str], trials: int = 16, episodes: int = 8, quick: bool = False
+) -> dict[str, Figure]:
+    """Aggregate steps/s of ``trials`` seeds in lockstep and one after another, and the ratio.
+
+    Both run the same recipes in this process with no state saves; each is
+    timed once (one repeat: the figure's min and max equal its median).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from labrl.backend import get_backend
+    from labrl.lockstep import train_many, trial_recipe
+    from labrl.loop import Seeds, train
+    from labrl.recipe import load_recipe
+    from labrl.runs import RunDirectory
+
+    if quick:
+        trials, episodes = min(trials, 4), min(episodes, 2)
+    recipe = load_recipe(
+        None,
+        [*overrides, f"run.episodes={episodes}", "run.state_interval_s=1e9",
+         f"run.checkpoint_every={episodes}"],
+    )  # fmt: skip
+    seeds = list(range(trials))
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        dirs = [RunDirectory.create(Path(tmp) / "lockstep", f"s{s}") for s in seeds]
+        train_many(recipe, seeds, dirs)
+        lock_rate = sum(int(d.read_episodes()[-1]["total_steps"]) for d in dirs) / (
+            time.perf_counter() - t0
+        )
+        t0, steps = time.perf_counter(), 0
+        for s in seeds:
+            r = trial_recipe(recipe, s)
+            d = RunDirectory.create(Path(tmp) / "alone", f"s{s}")
+            be = get_backend(r.backend.kind).from_recipe(r, Seeds(s).backend())
+            be.open()
+            try:
+                train(r, be, d)
+            finally:
+                be.close()
+            steps += int(d.read_episodes()[-1]["total_steps"])
+        alone_rate = steps / (time.perf_counter() - t0)
+    return {
+        "lockstep": figure([lock_rate], "steps/s"),
+        "sequential": figure([alone_rate], "steps/s"),
+        "ratio": figure([lock_rate / alone_rate], "x"),
+    }

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labrl.bench import Figure, time_per_call, training_throughput
+from labrl.bench import Figure, lockstep_throughput, time_per_call, training_throughput
 
 CARTPOLE = ["env.id=CartPole-v0", "env.kwargs={sutton_barto_reward: true}", "backend.kind=sim"]
 MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "backend.kind=sim"]
@@ -38,4 +38,6 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
         "train.sim.CartPole-v0.steps_per_s": training_throughput(CARTPOLE, quick),
         "train.sim.MountainCar-v0.steps_per_s": training_throughput(MOUNTAINCAR, quick),
     }
+    lock = lockstep_throughput(MOUNTAINCAR, trials=16, episodes=8, quick=quick)
+    out.update({f"lockstep16.sim.MountainCar-v0.{k}": v for k, v in lock.items()})
     return out
