@@ -352,11 +352,11 @@ def summarise(
 def _range(s: Stat, digits: int) -> str:
     if math.isnan(s.lo):
         return ""
-    return f" [{s.lo:,.{digits}f}-{s.hi:,.{digits}f}]"
+    return f" [{s.lo:,.{digits}f} to {s.hi:,.{digits}f}]"
 
 
 def markdown_tables(summary: dict[str, dict[str, Any]]) -> str:
-    """The result table (median [min-max of solved seeds]) and the labrl / peer ratio table."""
+    """The result table (median [min to max of solved seeds]) and the labrl / peer ratio table."""
     lines = [
         "| method | solved | episodes to solve | env steps to solve | wall s to solve "
         "| best MA100 | trained params | env steps/s | budget |",
@@ -365,7 +365,7 @@ def markdown_tables(summary: dict[str, dict[str, Any]]) -> str:
     for m, s in summary.items():
         failed = f" ({s['failed']} failed)" if s["failed"] else ""
         best = s["best_ma100"]
-        best_text = f"{np.median(best):.1f} [{min(best):.1f}-{max(best):.1f}]" if best else "n/a"
+        best_text = f"{np.median(best):.1f} [{min(best):.1f} to {max(best):.1f}]" if best else "n/a"
         lines.append(
             f"| {m} | {s['solved']}/{s['seeds']}{failed} "
             f"| {s['episodes'].text()}{_range(s['episodes'], 0)} "
@@ -426,6 +426,7 @@ def plot(results: list[RunResult], task: Task, path: Path, title_note: str = "")
         ax.axhline(task.threshold, color="k", ls="--", lw=0.8)
         ax.set_xscale("log")
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(xl)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"training return, {WINDOW}-episode moving average")
@@ -761,8 +762,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--methods",
         nargs="+",
+        choices=["labrl-sim", "labrl-dde", *PEERS],
         default=None,
-        help="subset of labrl-sim labrl-dde ppo dqn (default: all)",
+        help="a subset of the methods (default: all)",
     )
     p.add_argument("--episodes", type=int, default=None, help="labrl episodes (default: task's)")
     p.add_argument(
