@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labrl.bench import Figure, time_per_call
+from labrl.bench import Figure, lockstep_throughput, time_per_call, training_throughput
 from labrl.recipe import validate_recipe
 from sim_backend.dde import DdeBackend
 
@@ -62,4 +62,9 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     out["dde.simulated_s_per_wall_s.B64"] = _scaled(
         out["dde.respond_batch_us_per_input.B64"], lambda t: period_s / (t * 1e-6), "s/s"
     )
+    dde = ["backend.kind=dde", "reservoir.input_scale=0.6", "reservoir.input_bias=0.8"]
+    out["train.dde.CartPole-v0.steps_per_s"] = training_throughput(dde, quick)
+    mountaincar = [*dde, "env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5"]
+    lock = lockstep_throughput(mountaincar, trials=16, episodes=8, quick=quick)
+    out.update({f"lockstep16.dde.MountainCar-v0.{k}": v for k, v in lock.items()})
     return out
