@@ -82,6 +82,11 @@ def plot_rewards(
         ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
+    return save_figure(fig, out)
+
+
+def save_figure(fig: plt.Figure, out: Path) -> Path:
+    """Lay out, write (to a temporary name, then rename) and close ``fig``."""
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.stem + ".tmp" + out.suffix)

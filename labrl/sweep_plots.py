@@ -22,8 +22,7 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 from labrl.errors import InputError  # noqa: E402
-
-SUPPORTED = {".png", ".svg", ".pdf"}
+from labrl.plots import SUPPORTED, save_figure  # noqa: E402
 
 #: Axis names of the keys the paper sweeps; other keys are shown as they are.
 KEY_LABELS = {
@@ -177,13 +176,7 @@ def plot_sweep(
     ax.set_title(title or f"median of {n_max} trials; bars: min to max", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_sweep_dir(

@@ -164,11 +164,6 @@ def sequential_update_3(
     return True
 
 
-def sequential_kernel(n_actions: int):
-    """The fastest exact ``sequential_update`` variant for ``n_actions``."""
-    return {2: sequential_update_2, 3: sequential_update_3}.get(n_actions, sequential_update)
-
-
 @njit(cache=True, fastmath=True, nogil=True)
 def mean_update(
     weights: np.ndarray,

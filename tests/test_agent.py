@@ -11,8 +11,8 @@ from labrl.update_kernel import (
     all_finite,
     mean_update,
     reference_sequential_update,
-    sequential_kernel,
     sequential_update,
+    sequential_update_many,
 )
 
 
@@ -49,11 +49,15 @@ def test_compiled_sequential_update_equals_plain_sequential(n_actions):
     idx = rng.integers(0, m.size, 256)
     args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
     ref = reference_sequential_update(w, *args)
-    for kernel in {sequential_update, sequential_kernel(n_actions)}:
-        got = w.copy()
-        kernel(got, *args)
-        assert np.abs(got - w).max() > 1e-3  # it did move
-        np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
+    got = w.copy()
+    sequential_update(got, *args)  # the generic kernel
+    assert np.abs(got - w).max() > 1e-3  # it did move
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
+    got = w.copy()  # the fused 2- and 3-action kernels, as LinearQAgent.learn calls them
+    mem = args[:5]
+    sequential_update_many(got[None], *(a[None] for a in mem), idx[None], np.zeros(1, np.int64),
+                           4e-4, 0.995)  # fmt: skip
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
 
 
 def test_sequential_differs_from_one_averaged_step():
