@@ -188,6 +188,10 @@ class LockstepReservoirs:
             out[j] = self.members[i].respond(U[j])
         return out
 
+    def member_state(self, i: int) -> dict[str, Any]:
+        """Trial i's backend state in ``get_state``'s form (for ``--resume``)."""
+        return self.members[i].get_state()
+
     def describe(self) -> dict[str, Any]:
         return self.members[0].describe()
 

@@ -92,11 +92,10 @@ def training_throughput(
 ) -> Figure:
     """Environment steps per second of full training steps (encode, respond, act, step,
     store, Eq. (4)), with the replay memory full, outside any run-directory I/O."""
-    from labrl.agent import LinearQAgent, epsilon_at, initial_weights
+    from labrl.agent import epsilon_at
     from labrl.backend import get_backend
-    from labrl.loop import Seeds, make_encoder, make_env, play_episode
+    from labrl.loop import Seeds, make_encoder, make_env, make_learner, play_episode
     from labrl.recipe import load_recipe
-    from labrl.replay import ReplayMemory
 
     recipe = load_recipe(None, overrides)
     seeds = Seeds(0)
@@ -106,11 +105,7 @@ def training_throughput(
     try:
         encoder = make_encoder(recipe, env)
         ag = recipe.agent
-        agent = LinearQAgent(
-            initial_weights(seeds.weights(), int(env.action_space.n), backend.n_nodes),
-            ag.alpha, ag.gamma, seeds.agent(),
-        )  # fmt: skip
-        memory = ReplayMemory(ag.memory, backend.n_nodes)
+        agent, memory = make_learner(recipe, seeds, int(env.action_space.n), backend.n_nodes)
         episode = 0
 
         def play(min_steps: int) -> int:
@@ -120,7 +115,7 @@ def training_throughput(
                 eps = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
                 steps, _ = play_episode(
                     env, encoder, backend, agent, eps, seeds.env_reset_seed(episode),
-                    memory, ag.batch, ag.batch,
+                    memory, ag.batch, ag.learning_starts,
                 )  # fmt: skip
                 done += steps
                 episode += 1

@@ -162,6 +162,7 @@ class Outcome:
     status: str
     message: str | None
     run_dir: Any
+    summary: dict[str, Any] | None = None
 
 
 def run_with_cleanup(
@@ -188,7 +189,7 @@ def run_with_cleanup(
 
     make_env(recipe).close()  # a bad task id or space is an input error: fail before anything
     backend = _backend_for(recipe)
-    status, code, message = "completed", 0, None
+    status, code, message, summary = "completed", 0, None, None
     with sigterm_as_interrupt():
         try:
             backend.open()
@@ -218,8 +219,8 @@ def run_with_cleanup(
                 backend.close()
             finally:
                 if run_dir is not None:
-                    _finish(run_dir, recipe, status)
-    return Outcome(code, status, message, run_dir)
+                    summary = _finish(run_dir, recipe, status)
+    return Outcome(code, status, message, run_dir, summary)
 
 
 def execute(recipe: Recipe, out: Path, quiet: bool, body: Callable[..., Any], **kw: Any) -> int:
@@ -231,8 +232,8 @@ def execute(recipe: Recipe, out: Path, quiet: bool, body: Callable[..., Any], **
         err_console.print(
             f"[bold red]labrl:[/] {outcome.message}{where}", highlight=False, soft_wrap=True
         )
-    if run_dir is not None and (not quiet or outcome.code == 0):
-        summary = run_dir.read_summary()
+    if outcome.summary is not None and (not quiet or outcome.code == 0):
+        summary = outcome.summary
         console.print(
             f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
             f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}",

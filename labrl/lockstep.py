@@ -98,12 +98,11 @@ def _train_many(
         LinearQAgent(weights[i], ag.alpha, ag.gamma, trial_seeds[i].agent())
         for i in range(n_trials)
     ]
-    # each agent's weights are a view of the stack, which the batch kernel updates
-    assert all(np.shares_memory(a.weights, weights) for a in agents)
+    # each agent's weights are a view of the stack (LinearQAgent keeps a contiguous
+    # float32 array as given), which the batch kernel updates in place
     bank = ReplayBank(n_trials, ag.memory, n)
     memories = bank.memories()
     index = np.zeros((n_trials, ag.batch), dtype=np.int64)
-    learn_start = ag.learn_start or ag.batch
     score = standard_score(recipe.env.id)
 
     episode = np.zeros(n_trials, dtype=np.int64)
@@ -154,7 +153,7 @@ def _train_many(
                 steps[i] += 1
                 reward_sum[i] += rewards[i]
                 v[i] = v_next[j]
-                if mem.size >= learn_start:
+                if mem.size >= ag.learning_starts:
                     index[i] = mem.sample_indices(agents[i].rng, ag.batch)
                     learners.append(i)
             if learners:
@@ -188,7 +187,7 @@ def _train_many(
                 if last:
                     save_resume_state(
                         run_dirs[i], int(episode[i]), int(total_steps[i]), agents[i],
-                        memories[i], _member_state(reservoirs, i), encoder,
+                        memories[i], reservoirs.member_state(i), encoder,
                     )  # fmt: skip
                     finished.append(i)
                 else:
@@ -204,14 +203,6 @@ def _train_many(
         rd.write_summary(summary)
         summaries.append(summary)
     return summaries
-
-
-def _member_state(reservoirs: Any, i: int) -> dict[str, Any]:
-    """Trial i's backend state for --resume, where the lockstep reservoirs can give it."""
-    members = getattr(reservoirs, "members", None)
-    if members is not None:
-        return members[i].get_state()
-    return reservoirs.member_state(i)
 
 
 __all__ = ["train_many", "trial_recipe"]

@@ -119,6 +119,16 @@ class Seeds:
         return int(ss.generate_state(1)[0])
 
 
+def make_learner(
+    recipe: Recipe, seeds: Seeds, n_actions: int, n_nodes: int
+) -> tuple[LinearQAgent, ReplayMemory]:
+    """The readout (initial weights from the seeds) and an empty replay memory for a trial."""
+    ag = recipe.agent
+    weights = initial_weights(seeds.weights(), n_actions, n_nodes, ag.weight_init)
+    agent = LinearQAgent(weights, ag.alpha, ag.gamma, seeds.agent(), ag.update)
+    return agent, ReplayMemory(ag.memory, n_nodes)
+
+
 # -- one episode ---------------------------------------------------------------
 def play_episode(
     env: gym.Env,
@@ -138,20 +148,16 @@ def play_episode(
     """
     obs, _ = env.reset(seed=reset_seed)
     backend.reset()
-    encode, act, step = encoder.encode, agent.act, env.step
+    encode, respond, act, step = encoder.encode, backend.respond, agent.act, env.step
+    # Node states are float32 from here on (the replay memory's and the readout's
+    # type) whatever the backend returns, so a trial acts alike alone and in lockstep.
     f32 = np.float32
-
-    def respond(u: np.ndarray) -> np.ndarray:
-        # node states are float32 from here on (the replay memory's and the
-        # readout's type), whatever the backend returns
-        return np.asarray(backend.respond(u), dtype=f32)
-
-    v = respond(encode(obs))
+    v = np.asarray(respond(encode(obs)), dtype=f32)
     steps, reward_sum = 0, 0.0
     while True:
         action = act(v, epsilon)
         obs, reward, terminated, truncated, _ = step(action)
-        v_next = respond(encode(obs))
+        v_next = np.asarray(respond(encode(obs)), dtype=f32)
         steps += 1
         reward_sum += reward
         if memory is not None:
@@ -228,12 +234,7 @@ def train(
         encoder = make_encoder(recipe, env)
         seeds = Seeds(recipe.run.seed)
         ag, run = recipe.agent, recipe.run
-        weights = initial_weights(
-            seeds.weights(), int(env.action_space.n), backend.n_nodes, ag.weight_init
-        )
-        agent = LinearQAgent(weights, ag.alpha, ag.gamma, seeds.agent(), ag.update)
-        memory = ReplayMemory(ag.memory, backend.n_nodes)
-        learn_start = ag.learn_start or ag.batch
+        agent, memory = make_learner(recipe, seeds, int(env.action_space.n), backend.n_nodes)
         score = standard_score(recipe.env.id)
         first, total_steps = 0, 0
 
@@ -260,7 +261,7 @@ def train(
                 seeds.env_reset_seed(episode),
                 memory,
                 ag.batch,
-                learn_start,
+                ag.learning_starts,
             )
             total_steps += steps
             row = episode_row(

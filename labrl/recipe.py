@@ -117,6 +117,11 @@ class AgentSection(Section):
     eval_epsilon: float = Field(0.0, ge=0, le=1, description="epsilon for frozen-weight evaluation")
     weight_init: float = Field(0.1, ge=0, description="initial weights uniform in [-w, w]")
 
+    @property
+    def learning_starts(self) -> int:
+        """Transitions stored before Eq. (4) is first applied (``learn_start``, else ``batch``)."""
+        return self.learn_start or self.batch
+
     @model_validator(mode="after")
     def _batch_fits(self) -> AgentSection:
         if self.batch > self.memory:

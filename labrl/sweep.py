@@ -418,7 +418,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
 
             outcome = run_with_cleanup(rec, rd.path.parent, True, body, run_dir=rd, done=done)
             code, message = outcome.code, outcome.message
-            summary = rd.read_summary()
+            summary = outcome.summary or {}
         episodes = rd.read_episodes()
         row.update(
             status=summary.get("status", "failed" if code else "completed"),

@@ -41,6 +41,21 @@ def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
 
 
 @njit(cache=True, fastmath=True, nogil=True)
+def _td_target(
+    weights: np.ndarray, reward: np.float32, terminated: bool, v_next: np.ndarray, gamma: np.float32
+) -> np.float32:
+    """r + gamma max_b w_b . v' (r alone for a terminated transition), any number of actions."""
+    if terminated:
+        return reward
+    best = _dot(weights[0], v_next)
+    for b in range(1, weights.shape[0]):
+        q = _dot(weights[b], v_next)
+        if q > best:
+            best = q
+    return reward + gamma * best
+
+
+@njit(cache=True, fastmath=True, nogil=True)
 def sequential_update(
     weights: np.ndarray,
     v: np.ndarray,
@@ -51,33 +66,23 @@ def sequential_update(
     index: np.ndarray,
     alpha: float,
     gamma: float,
-) -> bool:
+) -> None:
     """Eq. (4) for transitions ``index[0], index[1], ...`` in order; in place.
 
-    Returns True; check the weights with :func:`all_finite` afterwards.
+    Check the weights with :func:`all_finite` afterwards.
     """
-    n_actions = weights.shape[0]
     n = weights.shape[1]
     alpha32 = np.float32(alpha)
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
         vk = v[k]
-        target = reward[k]
-        if not terminated[k]:
-            vn = v_next[k]
-            best = _dot(weights[0], vn)
-            for b in range(1, n_actions):
-                q = _dot(weights[b], vn)
-                if q > best:
-                    best = q
-            target += gamma32 * best
+        target = _td_target(weights, reward[k], terminated[k], v_next[k], gamma32)
         a = action[k]
         wa = weights[a]
         step = alpha32 * (target - _dot(wa, vk))
         for i in range(n):
             wa[i] += step * vk[i]
-    return True
 
 
 @njit(cache=True, fastmath=True, nogil=True)
@@ -91,7 +96,7 @@ def sequential_update_2(
     index: np.ndarray,
     alpha: float,
     gamma: float,
-) -> bool:
+) -> None:
     """``sequential_update`` for two actions (CartPole): the three dot products of a
     sample in one pass over the nodes, then the rank-1 step."""
     n = weights.shape[1]
@@ -118,7 +123,6 @@ def sequential_update_2(
         step = alpha32 * (target - q)
         for i in range(n):
             wa[i] += step * vk[i]
-    return True
 
 
 @njit(cache=True, fastmath=True, nogil=True)
@@ -132,7 +136,7 @@ def sequential_update_3(
     index: np.ndarray,
     alpha: float,
     gamma: float,
-) -> bool:
+) -> None:
     """``sequential_update`` for three actions (MountainCar, Acrobot), fused as for two."""
     n = weights.shape[1]
     w0 = weights[0]
@@ -161,7 +165,6 @@ def sequential_update_3(
         step = alpha32 * (target - q)
         for i in range(n):
             wa[i] += step * vk[i]
-    return True
 
 
 @njit(cache=True, fastmath=True, nogil=True)
@@ -176,7 +179,7 @@ def mean_update(
     alpha: float,
     gamma: float,
     scratch: np.ndarray,
-) -> bool:
+) -> None:
     """Eq. (4) averaged over the minibatch: every error from the same weights, one step.
 
     ``scratch`` is a float32 array shaped like ``weights``. Kept for the
@@ -188,15 +191,7 @@ def mean_update(
     for j in range(index.shape[0]):
         k = index[j]
         vk = v[k]
-        target = reward[k]
-        if not terminated[k]:
-            vn = v_next[k]
-            best = _dot(weights[0], vn)
-            for b in range(1, n_actions):
-                q = _dot(weights[b], vn)
-                if q > best:
-                    best = q
-            target += np.float32(gamma) * best
+        target = _td_target(weights, reward[k], terminated[k], v_next[k], np.float32(gamma))
         a = action[k]
         err = target - _dot(weights[a], vk)
         for i in range(n):
@@ -205,7 +200,6 @@ def mean_update(
     for b in range(n_actions):
         for i in range(n):
             weights[b, i] += scale * scratch[b, i]
-    return True
 
 
 def reference_sequential_update(

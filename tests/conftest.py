@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import pyvisa
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB_CONFIGS = ROOT / "lab_configs"
@@ -48,3 +49,18 @@ def read_summary(run_dir: Path) -> dict:
 def out(tmp_path: Path) -> Path:
     d = tmp_path / "runs"
     return d
+
+
+@pytest.fixture
+def rm():
+    """A pyvisa-py resource manager (real sockets, no VISA mock)."""
+    manager = pyvisa.ResourceManager("@py")
+    yield manager
+    manager.close()
+
+
+def open_visa(rm, resource: str, timeout_ms: int = 2000):
+    """Open an emulated instrument's SOCKET resource with newline terminations."""
+    return rm.open_resource(
+        resource, read_termination="\n", write_termination="\n", timeout=timeout_ms
+    )

@@ -12,8 +12,16 @@ import pyvisa
 from scipy.optimize import curve_fit
 
 from sim_backend.emulator import EmulatorConfig, running_emulator
-from sim_backend.emulator.benchmark import RawClient, configure, float_block, step
+from sim_backend.emulator.benchmark import (
+    RawClient,
+    configure,
+    configure_commands,
+    first_node_marker,
+    float_block,
+    step,
+)
 from sim_backend.optics import OpticalChain
+from tests.conftest import open_visa
 
 N_AWG = 6000
 RECORD = 13000  # 240 ns input + 12 ns cable delay at 50 GS/s, with margin
@@ -21,56 +29,14 @@ LEVELS = 12
 HOLD = N_AWG // LEVELS  # AWG samples per staircase step (20 ns)
 
 
-@pytest.fixture
-def rm():
-    manager = pyvisa.ResourceManager("@py")
-    yield manager
-    manager.close()
-
-
-def _open(rm, resource, timeout_ms=2000):
-    return rm.open_resource(
-        resource, read_termination="\n", write_termination="\n", timeout=timeout_ms
-    )
-
-
 def _setup(awg, scope, vpp=0.3, record=RECORD, scale=0.03, offset=0.14):
-    for cmd in (
-        "*CLS",
-        "CLOCk:SRATe 25e9",
-        f'WLISt:WAVeform:NEW "labrl_u",{N_AWG}',
-        'SOURce1:CASSet:WAVeform "labrl_u"',
-        f"SOURce1:VOLTage:AMPLitude {vpp}",
-        "SOURce1:RMODe TRIGgered",
-        "SOURce1:TINPut ATRigger",
-        "OUTPut1:STATe ON",
-        "AWGControl:RUN",
-    ):
+    awg_cmds, scope_cmds = configure_commands(N_AWG, record, vpp, scale, offset)
+    for cmd in awg_cmds:
         awg.write(cmd)
-    marker = np.zeros(N_AWG, dtype=np.uint8)
-    marker[:10] = 0x40  # marker 1 = bit 6
-    awg.write_binary_values('WLISt:WAVeform:MARKer:DATA "labrl_u",0,6000,', marker, datatype="B")
-    for cmd in (
-        "*CLS",
-        "HEADer OFF",
-        "HORizontal:MODE MANual",
-        "HORizontal:MODE:SAMPLERate 50e9",
-        f"HORizontal:MODE:RECOrdlength {record}",
-        "HORizontal:POSition 0",
-        f"CH1:SCAle {scale}",
-        f"CH1:OFFSet {offset}",
-        "CH2:SCAle 0.2",
-        "TRIGger:A:EDGE:SOUrce CH2",
-        "TRIGger:A:EDGE:SLOpe RISe",
-        "TRIGger:A:LEVel:CH2 0.5",
-        "ACQuire:MODe SAMple",
-        "ACQuire:STOPAfter SEQuence",
-        "DATa:SOUrce CH1",
-        "DATa:ENCdg SRIbinary",
-        "WFMOutpre:BYT_Nr 1",
-        "DATa:STARt 1",
-        f"DATa:STOP {record}",
-    ):
+    awg.write_binary_values(
+        'WLISt:WAVeform:MARKer:DATA "labrl_u",0,6000,', first_node_marker(N_AWG), datatype="B"
+    )
+    for cmd in scope_cmds:
         scope.write(cmd)
     assert awg.query("SYSTem:ERRor?") == '0,"No error"'
     assert scope.query("*ESR?") == "0"
@@ -104,7 +70,7 @@ def _staircase():
 
 def test_staircase_recovers_mzm_cos2_transfer(rm):
     with running_emulator(EmulatorConfig(seed=3)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource)
+        awg, scope = open_visa(rm, emu.awg_resource), open_visa(rm, emu.scope_resource)
         _setup(awg, scope)
         x, u = _staircase()
         _acquire(awg, scope, u)
@@ -134,7 +100,7 @@ def test_staircase_recovers_mzm_cos2_transfer(rm):
 
 def test_encodings_decode_to_the_same_volts_and_marker_on_ch2(rm):
     with running_emulator(EmulatorConfig(seed=4)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource)
+        awg, scope = open_visa(rm, emu.awg_resource), open_visa(rm, emu.scope_resource)
         _setup(awg, scope)
         _acquire(awg, scope, _staircase()[1])
         ref, _ = _volts(scope)
@@ -175,7 +141,7 @@ def test_encodings_decode_to_the_same_volts_and_marker_on_ch2(rm):
 
 def test_codes_clip_at_the_screen_edges(rm):
     with running_emulator(EmulatorConfig(seed=5)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource)
+        awg, scope = open_visa(rm, emu.awg_resource), open_visa(rm, emu.scope_resource)
         _setup(awg, scope, scale=0.005, offset=0.0)  # 0.14 V idle = 28 divisions: off screen
         _acquire(awg, scope, np.zeros(N_AWG, dtype=np.float32))
         codes = scope.query_binary_values("CURVe?", datatype="b", container=np.array)
@@ -192,7 +158,10 @@ def test_codes_clip_at_the_screen_edges(rm):
 
 def test_trigger_before_ready_is_missed_then_completes_after_ready(rm):
     with running_emulator(EmulatorConfig(seed=6, arming_time_s=0.3)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource, timeout_ms=500)
+        awg, scope = (
+            open_visa(rm, emu.awg_resource),
+            open_visa(rm, emu.scope_resource, timeout_ms=500),
+        )
         _setup(awg, scope)
         awg.write_binary_values(
             'WLISt:WAVeform:DATA "labrl_u",0,6000,', _staircase()[1], datatype="f"
@@ -212,7 +181,7 @@ def test_trigger_before_ready_is_missed_then_completes_after_ready(rm):
         assert awg.query("AWGControl:RSTate?") == "1"
         assert time.monotonic() - t0 < 0.4  # far below the scope's 0.5 s wait
         # a second scope connection sees READY; a trigger now completes the acquisition
-        other = _open(rm, emu.scope_resource)
+        other = open_visa(rm, emu.scope_resource)
         deadline = time.monotonic() + 2
         while other.query("TRIGger:STATE?") != "READY":
             assert time.monotonic() < deadline
@@ -224,18 +193,18 @@ def test_trigger_before_ready_is_missed_then_completes_after_ready(rm):
 
 def test_acquisition_stopped_from_another_connection_releases_opc(rm):
     with running_emulator(EmulatorConfig(seed=7)) as emu:
-        scope = _open(rm, emu.scope_resource, timeout_ms=3000)
+        scope = open_visa(rm, emu.scope_resource, timeout_ms=3000)
         scope.write("HEADer OFF;:ACQuire:STOPAfter SEQuence;STATE ON")
         scope.write("*OPC?")
         time.sleep(0.1)
-        other = _open(rm, emu.scope_resource)
+        other = open_visa(rm, emu.scope_resource)
         other.write("ACQuire:STATE OFF")
         assert scope.read() == "1"
 
 
 def test_awg_waveform_list_run_states_and_delete_stops(rm):
     with running_emulator(EmulatorConfig(seed=8)) as emu:
-        awg = _open(rm, emu.awg_resource)
+        awg = open_visa(rm, emu.awg_resource)
         assert awg.query("WLISt:SIZE?") == "0"
         awg.write('WLIS:WAV:NEW "a",100;NEW "b",200')
         assert awg.query("WLIS:LIST?") == '"a","b"'
@@ -269,7 +238,7 @@ def test_awg_waveform_list_run_states_and_delete_stops(rm):
 
 def test_continuous_play_triggers_the_scope_once_ready(rm):
     with running_emulator(EmulatorConfig(seed=9)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource)
+        awg, scope = open_visa(rm, emu.awg_resource), open_visa(rm, emu.scope_resource)
         _setup(awg, scope)
         awg.write("AWGControl:STOP;:SOURce1:RMODe CONTinuous;:AWGControl:RUN")
         assert awg.query("AWGControl:RSTate?") == "2"
@@ -280,7 +249,7 @@ def test_continuous_play_triggers_the_scope_once_ready(rm):
 
 def test_average_mode_needs_numavg_triggers(rm):
     with running_emulator(EmulatorConfig(seed=10, arming_time_s=1e-4)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource)
+        awg, scope = open_visa(rm, emu.awg_resource), open_visa(rm, emu.scope_resource)
         _setup(awg, scope)
         scope.write("ACQuire:MODe AVErage;NUMAVg 4;:WFMOutpre:BYT_Nr 2")
         awg.write_binary_values(
@@ -324,7 +293,10 @@ def _events(emu, awg, scope, u):
 
 def test_trigger_level_outside_the_marker_swing_never_triggers(rm):
     with running_emulator(EmulatorConfig(seed=12)) as emu:
-        awg, scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource, timeout_ms=300)
+        awg, scope = (
+            open_visa(rm, emu.awg_resource),
+            open_visa(rm, emu.scope_resource, timeout_ms=300),
+        )
         _setup(awg, scope)
         scope.write("TRIGger:A:LEVel:CH2 1.5;:ACQuire:STATE ON")
         time.sleep(0.01)

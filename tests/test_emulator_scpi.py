@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 import pytest
-import pyvisa
 
 from sim_backend.emulator import EmulatorConfig, running_emulator
 from sim_backend.emulator.benchmark import RawClient, float_block
@@ -19,6 +18,7 @@ from sim_backend.emulator.scpi import (
     parse_number,
     split_units,
 )
+from tests.conftest import open_visa
 
 # ---------------------------------------------------------------- pure functions
 
@@ -111,21 +111,8 @@ def emu():
         yield e
 
 
-@pytest.fixture
-def rm():
-    manager = pyvisa.ResourceManager("@py")
-    yield manager
-    manager.close()
-
-
-def _open(rm, resource, timeout_ms=2000):
-    return rm.open_resource(
-        resource, read_termination="\n", write_termination="\n", timeout=timeout_ms
-    )
-
-
 def test_long_short_and_mixed_case_forms_agree(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     awg.write("clock:srate 12.5e9")
     answers = {awg.query(q) for q in ("CLOCk:SRATe?", "CLOC:SRAT?", "clock:srat?", "ClOcK:sRaTe?")}
     assert answers == {"1.2500000000E+10"}
@@ -138,7 +125,7 @@ def test_long_short_and_mixed_case_forms_agree(emu, rm):
 
 
 def test_compound_messages_and_path_rule(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     assert awg.query("SOUR1:VOLT 0.4;VOLT?") == "4.0000000000E-01"
     assert awg.query("*IDN?;:AWGC:RST?") == "TEKTRONIX,AWG70002A,B030597,FV:7.1.0170.0;0"
     # relative to SOURce1: there is no SOURce1:AWGControl, so this is -113
@@ -147,18 +134,18 @@ def test_compound_messages_and_path_rule(emu, rm):
 
 
 def test_query_with_nothing_to_answer_leaves_nothing(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     assert awg.query("CLOC:SRAT?;FOO?;*IDN?") == (
         "2.5000000000E+10;TEKTRONIX,AWG70002A,B030597,FV:7.1.0170.0"
     )
-    scope = _open(rm, emu.scope_resource)
+    scope = open_visa(rm, emu.scope_resource)
     scope.write("FOO:BAR?")
     scope.write("CURVe?")  # no record yet: an execution error, no block
     assert scope.query("*IDN?").startswith("TEKTRONIX,DPO72304SX,")
 
 
 def test_values_out_of_range_are_errors_not_clamps(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     awg.write("SOUR1:VOLT 0.3")
     awg.write("SOUR1:VOLT 0.6")
     assert awg.query("SYST:ERR?").startswith("-222,")
@@ -166,7 +153,7 @@ def test_values_out_of_range_are_errors_not_clamps(emu, rm):
     awg.write("CLOC:SRAT 26e9")
     assert awg.query("SYST:ERR?").startswith("-222,")
     assert awg.query("CLOC:SRAT?") == "2.5000000000E+10"
-    scope = _open(rm, emu.scope_resource)
+    scope = open_visa(rm, emu.scope_resource)
     scope.write("HEADer OFF;CH1:SCAle 5")
     assert scope.query("*ESR?") == str(16 + 128)  # EXE, and PON since power-on
     assert "-222" in scope.query("ALLEv?")
@@ -174,7 +161,7 @@ def test_values_out_of_range_are_errors_not_clamps(emu, rm):
 
 
 def test_block_with_newline_and_semicolon_is_intact(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     awg.write('WLIS:WAV:NEW "w",8')
     value = np.frombuffer(b"\n;\n;", dtype="<f4")[0]  # 2.1e-3: its bytes are \n ; \n ;
     data = np.full(8, value, dtype="<f4")
@@ -186,7 +173,7 @@ def test_block_with_newline_and_semicolon_is_intact(emu, rm):
 
 
 def test_truncated_block_is_an_error_not_a_hang(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     awg.write('WLIS:WAV:NEW "w",100')
     awg.write_raw(b'WLIS:WAV:DATA "w",0,100,#3400' + b"\x00" * 100 + b"\n")
     time.sleep(0.5)  # > block_timeout_s: the server gives up on the missing 300 bytes
@@ -197,7 +184,7 @@ def test_truncated_block_is_an_error_not_a_hang(emu, rm):
 
 
 def test_malformed_block_header_is_an_error(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     awg.write('WLIS:WAV:NEW "w",4')
     awg.write('WLIS:WAV:DATA "w",0,4,#x1234')
     assert awg.query("SYST:ERR?").startswith("-161,")
@@ -206,12 +193,12 @@ def test_malformed_block_header_is_an_error(emu, rm):
 
 
 def test_unknown_header_queues_113_and_connection_stays_usable(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     awg.write("FOO:BAR 1")
     assert awg.query("*ESR?") == str(32 + 128)  # CME (+ PON from power-on)
     assert awg.query("SYST:ERR?").startswith('-113,"Undefined header')
     assert awg.query("SYST:ERR?") == '0,"No error"'
-    scope = _open(rm, emu.scope_resource)
+    scope = open_visa(rm, emu.scope_resource)
     scope.write("*CLS;FOO")
     assert scope.query("ALLEv?") == ':ALLEV 1,"No events to report - new events pending *ESR?"'
     scope.write("HEADer OFF")
@@ -222,7 +209,7 @@ def test_unknown_header_queues_113_and_connection_stays_usable(emu, rm):
 
 
 def test_error_queue_overflow_ends_in_350(emu, rm):
-    awg = _open(rm, emu.awg_resource)
+    awg = open_visa(rm, emu.awg_resource)
     for _ in range(40):
         awg.write("BOGUS")
     codes = [int(awg.query("SYST:ERR?").split(",")[0]) for _ in range(33)]
@@ -230,7 +217,7 @@ def test_error_queue_overflow_ends_in_350(emu, rm):
 
 
 def test_header_on_prefixes_scope_answers(emu, rm):
-    scope = _open(rm, emu.scope_resource)
+    scope = open_visa(rm, emu.scope_resource)
     assert scope.query("CH1:SCA?") == ":CH1:SCALE 100.0000E-3"
     assert scope.query("*IDN?").startswith("TEKTRONIX")  # common queries carry no header
     scope.write("VERBose OFF")
@@ -240,7 +227,7 @@ def test_header_on_prefixes_scope_answers(emu, rm):
 def test_raw_socket_client_gets_the_same_answers(emu, rm):
     queries_awg = ["*IDN?", "CLOC:SRAT?", "SOUR1:RMOD?", "AWGC:RST?", "SYST:ERR?", "WLIS:SIZE?"]
     queries_scope = ["*IDN?", "HEADer OFF;CH1:SCA?", "WFMOutpre?", "DAT:ENC?", "TRIG:STATE?"]
-    visa_awg, visa_scope = _open(rm, emu.awg_resource), _open(rm, emu.scope_resource)
+    visa_awg, visa_scope = open_visa(rm, emu.awg_resource), open_visa(rm, emu.scope_resource)
     a = [visa_awg.query(q) for q in queries_awg]
     s = [visa_scope.query(q) for q in queries_scope]
     raw_awg, raw_scope = RawClient(emu.awg_resource), RawClient(emu.scope_resource)

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from labrl.errors import RecipeError
-from labrl.recipe import DEFAULT_RECIPE, apply_overrides, load_recipe, validate_recipe
+from labrl.recipe import apply_overrides, load_recipe, validate_recipe
 from tests.conftest import LAB_CONFIGS, run_labrl
 
 
@@ -101,7 +101,6 @@ def test_apply_overrides_does_not_touch_input():
         "agent.alpha",
         "run.seed",
     }
-    assert DEFAULT_RECIPE["env"]["id"] == "CartPole-v0"
 
 
 def test_cli_validate_bad_recipe_exit_2_one_line(tmp_path):

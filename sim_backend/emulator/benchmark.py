@@ -83,39 +83,39 @@ def float_block(values: np.ndarray) -> bytes:
     return b"#" + str(len(length)).encode() + length + payload
 
 
-def configure(awg: RawClient, scope: RawClient, n_awg: int = N_AWG, n_scope: int = N_SCOPE) -> None:
-    """The driver's configure-once sequence (HW_CONTRACT.md), marker 1 high for the first node."""
-    for cmd in (
+def configure_commands(
+    n_awg: int = N_AWG,
+    n_scope: int = N_SCOPE,
+    vpp: float = 0.3,
+    ch1_scale_v: float = 0.03,
+    ch1_offset_v: float = 0.14,
+) -> tuple[list[str], list[str]]:
+    """The driver's configure-once sequence (HW_CONTRACT.md): AWG commands, scope commands.
+
+    The AWG's marker data (marker 1 high for the first node) follows the AWG
+    commands; each client sends it in its own block format.
+    """
+    awg = [
         "*CLS",
         "CLOCk:SRATe 25e9",
         f'WLISt:WAVeform:NEW "labrl_u",{n_awg}',
         'SOURce1:CASSet:WAVeform "labrl_u"',
-        "SOURce1:VOLTage:AMPLitude 0.3",
+        f"SOURce1:VOLTage:AMPLitude {vpp}",
         "SOURce1:RMODe TRIGgered",
         "SOURce1:TINPut ATRigger",
         "OUTPut1:STATe ON",
         "AWGControl:RUN",
-    ):
-        awg.write(cmd)
-    marker = np.zeros(n_awg, dtype=np.uint8)
-    marker[:10] = 0x40
-    length = str(n_awg).encode()
-    awg.write(
-        f'WLISt:WAVeform:MARKer:DATA "labrl_u",0,{n_awg},'.encode()
-        + b"#"
-        + str(len(length)).encode()
-        + length
-        + marker.tobytes()
-    )
-    for cmd in (
+    ]
+    scope = [
         "*CLS",
         "HEADer OFF",
         "HORizontal:MODE MANual",
         "HORizontal:MODE:SAMPLERate 50e9",
         f"HORizontal:MODE:RECOrdlength {n_scope}",
         "HORizontal:POSition 0",
-        "CH1:SCAle 0.03",
-        "CH1:OFFSet 0.14",
+        f"CH1:SCAle {ch1_scale_v}",
+        f"CH1:OFFSet {ch1_offset_v}",
+        "CH2:SCAle 0.2",
         "TRIGger:A:EDGE:SOUrce CH2",
         "TRIGger:A:EDGE:SLOpe RISe",
         "TRIGger:A:LEVel:CH2 0.5",
@@ -126,7 +126,32 @@ def configure(awg: RawClient, scope: RawClient, n_awg: int = N_AWG, n_scope: int
         "WFMOutpre:BYT_Nr 1",
         "DATa:STARt 1",
         f"DATa:STOP {n_scope}",
-    ):
+    ]
+    return awg, scope
+
+
+def first_node_marker(n_awg: int = N_AWG) -> np.ndarray:
+    """Marker bytes: marker 1 (bit 6) high for the first node's 10 samples."""
+    marker = np.zeros(n_awg, dtype=np.uint8)
+    marker[:10] = 0x40
+    return marker
+
+
+def configure(awg: RawClient, scope: RawClient, n_awg: int = N_AWG, n_scope: int = N_SCOPE) -> None:
+    """Send :func:`configure_commands` and the marker over raw sockets."""
+    awg_cmds, scope_cmds = configure_commands(n_awg, n_scope)
+    for cmd in awg_cmds:
+        awg.write(cmd)
+    marker = first_node_marker(n_awg)
+    length = str(n_awg).encode()
+    awg.write(
+        f'WLISt:WAVeform:MARKer:DATA "labrl_u",0,{n_awg},'.encode()
+        + b"#"
+        + str(len(length)).encode()
+        + length
+        + marker.tobytes()
+    )
+    for cmd in scope_cmds:
         scope.write(cmd)
     awg.query("*OPC?")
     scope.query("*OPC?")
