@@ -139,6 +139,8 @@ def _train_many(
                     actions[i] = agents[i].act(v[i], epsilon[i])
                     obs, rewards[i], terminated[i], truncated, _ = envs[i].step(int(actions[i]))
                     ended[i] = terminated[i] or truncated
+                    # a time limit stored as terminal when the recipe says so
+                    terminated[i] |= truncated and not ag.bootstrap_truncated
                 U[i] = encoder.encode(obs)
             v_next = reservoirs.respond_rows(U[rows], rows)
 

@@ -140,8 +140,11 @@ def play_episode(
     memory: ReplayMemory | None = None,
     batch: int = 0,
     learn_start: int = 0,
+    bootstrap_truncated: bool = True,
 ) -> tuple[int, float]:
     """Play one episode; learn from ``memory`` when it is given. Returns (steps, reward sum).
+
+    ``bootstrap_truncated`` False stores a time-limit step as terminal (no max term).
 
     Raises:
         DivergenceError: the weights became non-finite.
@@ -161,7 +164,9 @@ def play_episode(
         steps += 1
         reward_sum += reward
         if memory is not None:
-            memory.add(v, action, reward, v_next, terminated)
+            memory.add(
+                v, action, reward, v_next, terminated or (truncated and not bootstrap_truncated)
+            )
             if memory.size >= learn_start and not agent.learn(memory, batch):
                 raise DivergenceError(
                     f"the readout weights became NaN/inf at step {steps}; "
@@ -262,6 +267,7 @@ def train(
                 memory,
                 ag.batch,
                 ag.learning_starts,
+                ag.bootstrap_truncated,
             )
             total_steps += steps
             row = episode_row(

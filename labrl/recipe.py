@@ -115,6 +115,11 @@ class AgentSection(Section):
         0.04, ge=0, description="k_eps: eps = eps0 + (1-eps0) exp(-k n_ep)"
     )
     eval_epsilon: float = Field(0.0, ge=0, le=1, description="epsilon for frozen-weight evaluation")
+    bootstrap_truncated: bool = Field(
+        True,
+        description="bootstrap at the time limit (gymnasium >= 1.0); false: treat it as "
+        "terminal, as gym's single done flag did when the paper was written",
+    )
     weight_init: float = Field(0.1, ge=0, description="initial weights uniform in [-w, w]")
 
     @property

@@ -686,6 +686,21 @@ def _run_sequential(
     return False
 
 
+#: Worker settings for trials: a trial is a Python loop that releases the GIL
+#: in every compiled call, and each of these periodic callbacks of the worker's
+#: event loop takes it back. At their defaults (10 ms profiler, 20 ms tick, 100 ms
+#: memory and 500 ms system monitors, which read /proc) a trial's thread waited for
+#: the GIL in about a fifth of its samples (py-spy) and a MountainCar dde trial ran
+#: at 336 us per step against 192 us outside Dask.
+WORKER_QUIET = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "10s",
+    "distributed.admin.system-monitor.disk": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
 def _run_dask(
     tasks: list[Task],
     trials: TrialsFile,
@@ -700,7 +715,7 @@ def _run_dask(
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
-    with dask.config.set({"distributed.scheduler.allowed-failures": retries}):
+    with dask.config.set({"distributed.scheduler.allowed-failures": retries, **WORKER_QUIET}):
         if scheduler is None:
             cluster = LocalCluster(
                 n_workers=workers,
@@ -739,7 +754,7 @@ def _run_dask(
                     progress.finished(_record(trials, plan, row))
                 fut.release()
             now = time.monotonic()
-            if now - last_poll > 0.5:
+            if now - last_poll > 2.0:  # an RPC to the scheduler: not in a tight loop
                 with contextlib.suppress(Exception):  # the display must not stop a sweep
                     # processing() lists the tasks handed to a worker, queued ones included;
                     # a worker runs as many at a time as it has threads.
@@ -752,7 +767,7 @@ def _run_dask(
                     )
                 last_poll = now
             if not batch:
-                time.sleep(0.1)
+                time.sleep(0.5)
         progress.set_running(0)
     finally:
         with contextlib.suppress(Exception):
