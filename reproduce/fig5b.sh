@@ -3,13 +3,16 @@
 # the feedback strength kappa = 0, 0.1, ..., 1.5 for b = 0.9, 0.7, 0.5;
 # 10 trials (seeds 0-9) of 1000 episodes per point: 480 trials.
 # Paper: best near kappa = 1, worse above 1; b = 0.5 flat near -200.
+# KAPPA_GRID=0:1.5:0.3 TRIALS=3 runs the coarse grid REPRODUCTION.md reports
+# (54 trials, into results/fig5b-coarse); the full grid needs about 3 hours here.
 source "$(dirname "$0")/common.sh"
-out=$RESULTS/fig5b
+kappa_grid=${KAPPA_GRID:-0:1.5:0.1}
+out=$RESULTS/fig5b${KAPPA_GRID:+-coarse}
 labrl_allow_failures sweep lab_configs/mountaincar_dde.yaml \
-    --grid backend.dde.feedback_strength=0:1.5:0.1 --grid reservoir.input_bias=0.9,0.7,0.5 \
+    --grid backend.dde.feedback_strength=$kappa_grid --grid reservoir.input_bias=0.9,0.7,0.5 \
     --trials "${TRIALS:-10}" --episodes "${EPISODES:-1000}" \
     --set run.checkpoint_every=100 --set run.state_interval_s=60 \
     --out "$out" ${WORKERS:+--workers "$WORKERS"} ${SCHEDULER:+--scheduler "$SCHEDULER"}
 "$LABRL" sweep-plot "$out" --x backend.dde.feedback_strength --curve reservoir.input_bias \
-    --title "Fig. 5b: MountainCar-v0, dde, 1000 episodes" --out "$FIGURES/fig5b.png"
+    --title "Fig. 5b: MountainCar-v0, dde, 1000 episodes, kappa $kappa_grid, ${TRIALS:-10} trials" --out "$FIGURES/fig5b.png"
 python reproduce/summarize.py "$out"
