@@ -115,7 +115,7 @@ def training_throughput(
                 eps = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
                 steps, _ = play_episode(
                     env, encoder, backend, agent, eps, seeds.env_reset_seed(episode),
-                    memory, ag.batch, ag.learning_starts, ag.bootstrap_truncated,
+                    memory, ag,
                 )  # fmt: skip
                 done += steps
                 episode += 1

@@ -28,6 +28,7 @@ from labrl.loop import (
     make_env,
     save_resume_state,
     standard_score,
+    stored_terminated,
     summary_of,
 )
 from labrl.recipe import Recipe, validate_recipe
@@ -137,10 +138,9 @@ def _train_many(
                     steps[i], reward_sum[i], started[i] = 0, 0.0, time.perf_counter()
                 else:
                     actions[i] = agents[i].act(v[i], epsilon[i])
-                    obs, rewards[i], terminated[i], truncated, _ = envs[i].step(int(actions[i]))
-                    ended[i] = terminated[i] or truncated
-                    # a time limit stored as terminal when the recipe says so
-                    terminated[i] |= truncated and not ag.bootstrap_truncated
+                    obs, rewards[i], term, truncated, _ = envs[i].step(int(actions[i]))
+                    ended[i] = term or truncated
+                    terminated[i] = stored_terminated(term, truncated, ag.bootstrap_truncated)
                 U[i] = encoder.encode(obs)
             v_next = reservoirs.respond_rows(U[rows], rows)
 

@@ -31,7 +31,7 @@ from labrl.agent import LinearQAgent, epsilon_at, initial_weights
 from labrl.backend import ReservoirBackend
 from labrl.encoding import InputEncoder, make_mask, observation_bounds, task_family
 from labrl.errors import DivergenceError, InputError
-from labrl.recipe import Recipe
+from labrl.recipe import AgentSection, Recipe
 from labrl.replay import ReplayMemory
 from labrl.runs import EPISODE_COLUMNS, RunDirectory, moving_average, summarise
 
@@ -130,6 +130,14 @@ def make_learner(
 
 
 # -- one episode ---------------------------------------------------------------
+def stored_terminated(terminated: bool, truncated: bool, bootstrap_truncated: bool) -> bool:
+    """The replay memory's ``terminated`` flag of a step (no max term in Eq. (4) if True).
+
+    A time limit bootstraps unless ``agent.bootstrap_truncated`` is false.
+    """
+    return terminated or (truncated and not bootstrap_truncated)
+
+
 def play_episode(
     env: gym.Env,
     encoder: InputEncoder,
@@ -138,13 +146,11 @@ def play_episode(
     epsilon: float,
     reset_seed: int,
     memory: ReplayMemory | None = None,
-    batch: int = 0,
-    learn_start: int = 0,
-    bootstrap_truncated: bool = True,
+    rules: AgentSection | None = None,
 ) -> tuple[int, float]:
-    """Play one episode; learn from ``memory`` when it is given. Returns (steps, reward sum).
-
-    ``bootstrap_truncated`` False stores a time-limit step as terminal (no max term).
+    """Play one episode; learn from ``memory`` when it is given, by ``rules`` (the
+    recipe's ``agent`` section, then required: minibatch, learning start, time-limit
+    bootstrap). Returns (steps, reward sum).
 
     Raises:
         DivergenceError: the weights became non-finite.
@@ -155,6 +161,14 @@ def play_episode(
     # Node states are float32 from here on (the replay memory's and the readout's
     # type) whatever the backend returns, so a trial acts alike alone and in lockstep.
     f32 = np.float32
+    if memory is not None:
+        if rules is None:
+            raise ValueError("play_episode: a replay memory needs the agent rules")
+        batch, learn_start, bootstrap = (
+            rules.batch,
+            rules.learning_starts,
+            rules.bootstrap_truncated,
+        )
     v = np.asarray(respond(encode(obs)), dtype=f32)
     steps, reward_sum = 0, 0.0
     while True:
@@ -165,7 +179,7 @@ def play_episode(
         reward_sum += reward
         if memory is not None:
             memory.add(
-                v, action, reward, v_next, terminated or (truncated and not bootstrap_truncated)
+                v, action, reward, v_next, stored_terminated(terminated, truncated, bootstrap)
             )
             if memory.size >= learn_start and not agent.learn(memory, batch):
                 raise DivergenceError(
@@ -265,9 +279,7 @@ def train(
                 epsilon,
                 seeds.env_reset_seed(episode),
                 memory,
-                ag.batch,
-                ag.learning_starts,
-                ag.bootstrap_truncated,
+                ag,
             )
             total_steps += steps
             row = episode_row(

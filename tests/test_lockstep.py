@@ -18,6 +18,17 @@ def without_timing(rows):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
+def train_alone(tmp_path, recipe, seed, kind):
+    """Train ``seed`` of ``recipe`` as a single run; returns its directory and (closed) backend."""
+    r = trial_recipe(recipe, seed)
+    alone = RunDirectory.create(tmp_path / "alone", f"s{seed}")
+    be = get_backend(kind).from_recipe(r, Seeds(seed).backend())
+    be.open()
+    train(r, be, alone)
+    be.close()
+    return alone, be
+
+
 def test_batch_kernel_is_bitwise_the_single_kernel():
     rng = np.random.default_rng(0)
     t, m, n = 3, 300, 600
@@ -53,12 +64,7 @@ def test_train_many_equals_each_seed_alone(tmp_path, overrides):
     summaries = train_many(recipe, seeds, dirs)
     assert [s["status"] for s in summaries] == ["completed"] * 3
     for s, d in zip(seeds, dirs, strict=True):
-        r = trial_recipe(recipe, s)
-        alone = RunDirectory.create(tmp_path / "alone", f"s{s}")
-        be = get_backend("sim").from_recipe(r, Seeds(s).backend())
-        be.open()
-        train(r, be, alone)
-        be.close()
+        alone, _ = train_alone(tmp_path, recipe, s, "sim")
         assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
         assert np.array_equal(d.load_checkpoint(last)[1], alone.load_checkpoint(last)[1])
         assert d.read_summary()["episodes"] == last
@@ -87,11 +93,7 @@ def test_dde_lockstep_equals_each_seed_alone(tmp_path, extra):
     dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
     train_many(recipe, seeds, dirs)
     for s, d in zip(seeds, dirs, strict=True):
-        r = trial_recipe(recipe, s)
-        alone = RunDirectory.create(tmp_path / "alone", f"s{s}")
-        be = get_backend("dde").from_recipe(r, Seeds(s).backend())
-        be.open()
-        train(r, be, alone)
+        alone, be = train_alone(tmp_path, recipe, s, "dde")
         assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
         assert np.array_equal(d.load_checkpoint(3)[1], alone.load_checkpoint(3)[1])
         # the saved state resumes as a single run would

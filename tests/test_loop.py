@@ -28,9 +28,7 @@ def test_time_limit_is_terminal_only_when_the_recipe_says_so(bootstrap_truncated
     backend = get_backend("sim").from_recipe(recipe, seeds.backend())
     backend.open()
     agent, memory = make_learner(recipe, seeds, 3, recipe.reservoir.nodes)
-    steps, reward_sum = play_episode(
-        env, encoder, backend, agent, 1.0, 0, memory, 2, 2, bootstrap_truncated
-    )
+    steps, reward_sum = play_episode(env, encoder, backend, agent, 1.0, 0, memory, recipe.agent)
     backend.close()
     assert (steps, reward_sum, memory.size) == (6, -6.0, 6)
     # only the time-limit step may be stored as terminal, and only when asked
