@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numba
 import numpy as np
 
 from labrl.agent import LinearQAgent, epsilon_at, initial_weights
@@ -34,7 +35,11 @@ from labrl.loop import (
 from labrl.recipe import Recipe, validate_recipe
 from labrl.replay import ReplayBank
 from labrl.runs import RunDirectory
-from labrl.update_kernel import all_finite, sequential_update_many
+from labrl.update_kernel import (
+    all_finite,
+    sequential_update_many,
+    sequential_update_many_parallel,
+)
 
 TrialCallback = Callable[[int, dict[str, Any]], None]
 
@@ -105,6 +110,11 @@ def _train_many(
     memories = bank.memories()
     index = np.zeros((n_trials, ag.batch), dtype=np.int64)
     score = standard_score(recipe.env.id)
+    # numba's threads (NUMBA_NUM_THREADS; a sweep worker gets its share of the
+    # cores) split the trials' updates; the result is the same either way
+    update_many = (
+        sequential_update_many_parallel if numba.get_num_threads() > 1 else sequential_update_many
+    )
 
     episode = np.zeros(n_trials, dtype=np.int64)
     steps = np.zeros(n_trials, dtype=np.int64)
@@ -159,7 +169,7 @@ def _train_many(
                     index[i] = mem.sample_indices(agents[i].rng, ag.batch)
                     learners.append(i)
             if learners:
-                sequential_update_many(
+                update_many(
                     weights, bank.v, bank.action, bank.reward, bank.v_next, bank.terminated,
                     index, np.asarray(learners, dtype=np.int64), ag.alpha, ag.gamma,
                 )  # fmt: skip

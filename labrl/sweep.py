@@ -33,6 +33,7 @@ import csv
 import hashlib
 import itertools
 import json
+import os
 import re
 import shutil
 import sys
@@ -701,6 +702,15 @@ WORKER_QUIET = {
 }
 
 
+def worker_threads_env(workers: int) -> dict[str, str]:
+    """Environment of a local worker: its share of the cores for numba's threads.
+
+    Lockstep trials spread their updates over numba's threads; without a share,
+    every worker would start one thread per core and they would contend.
+    """
+    return {"NUMBA_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // max(1, workers)))}
+
+
 def _run_dask(
     tasks: list[Task],
     trials: TrialsFile,
@@ -723,6 +733,7 @@ def _run_dask(
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address="127.0.0.1:0",  # loopback only, any free port
+                env=worker_threads_env(workers),
             )
             client = Client(cluster)
         else:
@@ -814,8 +825,6 @@ def run_sweep(
     Returns:
         0 all trials completed, 1 some failed, 130 interrupted.
     """
-    import os
-
     from labrl.cli import sigterm_as_interrupt
     from labrl.runs import atomic_write_text
 

@@ -15,7 +15,7 @@ nothing per call.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, nogil=True)
@@ -225,6 +225,38 @@ def reference_sequential_update(
 
 
 @njit(cache=True, nogil=True)
+def _update_trial(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    t: int,
+    alpha: float,
+    gamma: float,
+) -> None:
+    """Eq. (4) over trial ``t``'s minibatch with the kernel for its number of actions."""
+    n_actions = weights.shape[1]
+    if n_actions == 2:
+        sequential_update_2(
+            weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
+            alpha, gamma,
+        )  # fmt: skip
+    elif n_actions == 3:
+        sequential_update_3(
+            weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
+            alpha, gamma,
+        )  # fmt: skip
+    else:
+        sequential_update(
+            weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
+            alpha, gamma,
+        )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
 def sequential_update_many(
     weights: np.ndarray,
     v: np.ndarray,
@@ -243,21 +275,31 @@ def sequential_update_many(
     only the trials listed in ``learners`` update. Each trial runs the same
     compiled kernel as a single trial does, so results are identical.
     """
-    n_actions = weights.shape[1]
     for j in range(learners.shape[0]):
-        t = learners[j]
-        if n_actions == 2:
-            sequential_update_2(
-                weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
-                alpha, gamma,
-            )  # fmt: skip
-        elif n_actions == 3:
-            sequential_update_3(
-                weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
-                alpha, gamma,
-            )  # fmt: skip
-        else:
-            sequential_update(
-                weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
-                alpha, gamma,
-            )  # fmt: skip
+        _update_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
+                      alpha, gamma)  # fmt: skip
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def sequential_update_many_parallel(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    learners: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> None:
+    """``sequential_update_many`` with the trials spread over numba's threads.
+
+    Trials are independent and each runs whole on one thread with the same
+    kernel, so the result is bit for bit that of the serial call. Worth it
+    when the trials' memories do not fit in cache: each core then brings its
+    own share of memory bandwidth (benchmarks/update_memory.py).
+    """
+    for j in prange(learners.shape[0]):
+        _update_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
+                      alpha, gamma)  # fmt: skip

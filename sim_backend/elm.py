@@ -164,6 +164,13 @@ class SimBackend(ReservoirBackend):
             noise *= np.float32(self.settings.noise_std)
         return self._run(U, out, noise)
 
+    @classmethod
+    def lockstep(cls, recipe: Any, rngs: list[np.random.Generator]) -> Any:
+        """T machines of one recipe, one kernel call per step (:mod:`sim_backend.elm_lockstep`)."""
+        from sim_backend.elm_lockstep import SimLockstep
+
+        return SimLockstep(recipe, rngs)
+
     def get_state(self) -> dict[str, Any]:
         """RNG state plus the drawn, unused noise rows."""
         return {**super().get_state(), "noise_block": self._noise_block.copy(),

@@ -10,7 +10,11 @@ from labrl.lockstep import train_many, trial_recipe
 from labrl.loop import Seeds, train
 from labrl.recipe import load_recipe
 from labrl.runs import RunDirectory
-from labrl.update_kernel import sequential_update_2, sequential_update_many
+from labrl.update_kernel import (
+    sequential_update_2,
+    sequential_update_many,
+    sequential_update_many_parallel,
+)
 from tests.conftest import LAB_CONFIGS
 
 
@@ -29,7 +33,12 @@ def train_alone(tmp_path, recipe, seed, kind):
     return alone, be
 
 
-def test_batch_kernel_is_bitwise_the_single_kernel():
+@pytest.mark.parametrize(
+    "update_many",
+    [sequential_update_many, sequential_update_many_parallel],
+    ids=["serial", "threads"],
+)
+def test_batch_kernel_is_bitwise_the_single_kernel(update_many):
     rng = np.random.default_rng(0)
     t, m, n = 3, 300, 600
     v = rng.random((t, m, n), dtype=np.float32)
@@ -40,7 +49,7 @@ def test_batch_kernel_is_bitwise_the_single_kernel():
     idx = rng.integers(0, m, (t, 256))
     w = rng.uniform(-0.1, 0.1, (t, 2, n)).astype(np.float32)
     many = w.copy()
-    sequential_update_many(many, v, act, rew, vn, term, idx, np.array([0, 2]), 4e-4, 0.995)
+    update_many(many, v, act, rew, vn, term, idx, np.array([0, 2]), 4e-4, 0.995)
     for i in range(t):
         one = w[i].copy()
         if i != 1:

@@ -263,12 +263,23 @@ def test_a_trial_whose_worker_dies_is_run_again(tmp_path, cluster):
     assert all(Path(t.run_dir + ".died").exists() for t in plan.trials)
 
 
+def _row_noting_threads(spec: TrialSpec) -> dict:
+    """``_row``, after noting how many threads numba has in this worker."""
+    import numba
+
+    Path(spec.run_dir + ".threads").write_text(str(numba.get_num_threads()))
+    return _row(spec)
+
+
 def test_without_scheduler_a_local_cluster_of_w_workers_runs_the_trials(tmp_path):
     plan = plan_sweep(None, ["reservoir.input_bias=0.8,0.9"], tmp_path / "s", trials=2)
-    assert run_sweep(plan, workers=1, quiet=True, figure=False, trial_fn=_row) == 0
+    assert run_sweep(plan, workers=2, quiet=True, figure=False, trial_fn=_row_noting_threads) == 0
     rows = read_rows(tmp_path / "s")
     seen = sorted((r["reservoir.input_bias"], r["seed"]) for r in rows)
     assert seen == [("0.8", "0"), ("0.8", "1"), ("0.9", "0"), ("0.9", "1")]
+    # each of the 2 workers gets its share of the cores for numba's threads
+    share = max(1, (os.cpu_count() or 1) // 2)
+    assert {Path(t.run_dir + ".threads").read_text() for t in plan.trials} == {str(share)}
 
 
 def test_a_trial_finished_before_a_kill_is_recorded_without_running_again(tmp_path):
