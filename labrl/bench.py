@@ -142,51 +142,77 @@ def core_figures(backend: str | None, quick: bool) -> dict[str, Figure]:
 
 
 def lockstep_throughput(
-    overrides: list[str], trials: int = 16, episodes: int = 8, quick: bool = False
+    overrides: list[str],
+    trials: int = 16,
+    episodes: int = 8,
+    quick: bool = False,
+    repeats: int = 3,
 ) -> dict[str, Figure]:
     """Aggregate steps/s of ``trials`` seeds in lockstep and one after another, and the ratio.
 
-    Both run the same recipes in this process with no state saves; each is
-    timed once (one repeat: the figure's min and max equal its median).
+    Both run the same recipes in this process with no state saves. Each repeat
+    times both, in alternating order so that a drift of the machine's speed
+    hits both alike; the ratio is taken per repeat. The warm-up touches as much
+    memory as the lockstep group's replay memories once: on a virtual machine
+    the first touch of memory can cost ten times a later one (measured here:
+    3.6 s against 0.4 s per GiB), which would be charged to lockstep alone.
     """
     import tempfile
     from pathlib import Path
 
-    from labrl.backend import get_backend
-    from labrl.lockstep import train_many, trial_recipe
-    from labrl.loop import Seeds, train
     from labrl.recipe import load_recipe
-    from labrl.runs import RunDirectory
 
     if quick:
-        trials, episodes = min(trials, 4), min(episodes, 2)
+        trials, episodes, repeats = min(trials, 4), min(episodes, 2), 1
     recipe = load_recipe(
         None,
         [*overrides, f"run.episodes={episodes}", "run.state_interval_s=1e9",
          f"run.checkpoint_every={episodes}"],
     )  # fmt: skip
     seeds = list(range(trials))
+    np.ones(2 * trials * recipe.agent.memory * recipe.reservoir.nodes, dtype=np.float32)
+    lock, alone = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        dirs = [RunDirectory.create(Path(tmp) / "lockstep", f"s{s}") for s in seeds]
-        train_many(recipe, seeds, dirs)
-        lock_rate = sum(int(d.read_episodes()[-1]["total_steps"]) for d in dirs) / (
-            time.perf_counter() - t0
-        )
-        t0, steps = time.perf_counter(), 0
-        for s in seeds:
-            r = trial_recipe(recipe, s)
-            d = RunDirectory.create(Path(tmp) / "alone", f"s{s}")
-            be = get_backend(r.backend.kind).from_recipe(r, Seeds(s).backend())
-            be.open()
-            try:
-                train(r, be, d)
-            finally:
-                be.close()
-            steps += int(d.read_episodes()[-1]["total_steps"])
-        alone_rate = steps / (time.perf_counter() - t0)
+        for k in range(repeats):
+            order = (_lockstep_rate, _alone_rate) if k % 2 == 0 else (_alone_rate, _lockstep_rate)
+            for fn in order:
+                rate = fn(recipe, seeds, Path(tmp) / f"{fn.__name__}{k}")
+                (lock if fn is _lockstep_rate else alone).append(rate)
     return {
-        "lockstep": figure([lock_rate], "steps/s"),
-        "sequential": figure([alone_rate], "steps/s"),
-        "ratio": figure([lock_rate / alone_rate], "x"),
+        "lockstep": figure(lock, "steps/s"),
+        "sequential": figure(alone, "steps/s"),
+        "ratio": figure(np.asarray(lock) / np.asarray(alone), "x"),
     }
+
+
+def _lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
+    """Aggregate steps/s of ``seeds`` trained together (:func:`labrl.lockstep.train_many`)."""
+    from labrl.lockstep import train_many
+    from labrl.runs import RunDirectory
+
+    t0 = time.perf_counter()
+    dirs = [RunDirectory.create(out, f"s{s}") for s in seeds]
+    train_many(recipe, seeds, dirs)
+    steps = sum(int(d.read_episodes()[-1]["total_steps"]) for d in dirs)
+    return steps / (time.perf_counter() - t0)
+
+
+def _alone_rate(recipe: Any, seeds: list[int], out: Any) -> float:
+    """Aggregate steps/s of ``seeds`` trained one after another, each as ``labrl run`` does."""
+    from labrl.backend import get_backend
+    from labrl.lockstep import trial_recipe
+    from labrl.loop import Seeds, train
+    from labrl.runs import RunDirectory
+
+    t0, steps = time.perf_counter(), 0
+    for s in seeds:
+        r = trial_recipe(recipe, s)
+        d = RunDirectory.create(out, f"s{s}")
+        be = get_backend(r.backend.kind).from_recipe(r, Seeds(s).backend())
+        be.open()
+        try:
+            train(r, be, d)
+        finally:
+            be.close()
+        steps += int(d.read_episodes()[-1]["total_steps"])
+    return steps / (time.perf_counter() - t0)

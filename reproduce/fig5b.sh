@@ -3,8 +3,9 @@
 # the feedback strength kappa = 0, 0.1, ..., 1.5 for b = 0.9, 0.7, 0.5;
 # 10 trials (seeds 0-9) of 1000 episodes per point: 480 trials.
 # Paper: best near kappa = 1, worse above 1; b = 0.5 flat near -200.
-# KAPPA_GRID=0:1.5:0.3 TRIALS=3 runs the coarse grid REPRODUCTION.md reports
-# (54 trials, into results/fig5b-coarse); the full grid needs about 3 hours here.
+# KAPPA_GRID=0:1.5:0.3 runs the coarse grid REPRODUCTION.md reports
+# (180 trials, about 1.2 hours, into results/fig5b-coarse); the full grid needs about
+# 3 hours here (the sweep resumes: run it in parts).
 source "$(dirname "$0")/common.sh"
 kappa_grid=${KAPPA_GRID:-0:1.5:0.1}
 out=$RESULTS/fig5b${KAPPA_GRID:+-coarse}
