@@ -163,7 +163,7 @@ def parse_grid(item: str) -> Axis:
             texts.extend(expanded)
     seen: set[str] = set()
     for t in texts:
-        canon = repr(yaml.safe_load(t))
+        canon = grid_value_key(t)
         if canon in seen:
             raise InputError(f"--grid {key}: value {t} is given twice")
         seen.add(canon)
@@ -554,22 +554,43 @@ class TrialsFile:
             fh.flush()
 
 
+def grid_value_key(text: str) -> str:
+    """A grid value's identity: ``0``, ``0.0`` and ``0.00`` are one value, ``sim`` another."""
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:  # a hand-edited trials.csv: compare the text itself
+        return repr(text)
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return repr(float(value))
+    return repr(value)
+
+
+def _row_key(values: dict[str, Any], keys: list[str]) -> tuple:
+    """(grid values by identity, seed) of a trials.csv row or a planned trial.
+
+    Matching by value, not by the point's name, lets ``--grid x=0,0.3`` find the
+    trials that ``--grid x=0:0.3:0.3`` (values ``0.0``, ``0.3``) completed.
+    """
+    return (*(grid_value_key(str(values.get(k, ""))) for k in keys), str(values["seed"]))
+
+
 def _todo(plan: SweepPlan, rows: list[dict[str, str]]) -> tuple[list[TrialSpec], int]:
     """Trials still to run (and how many are done), from the rows already recorded.
 
     Raises:
         InputError: a completed row of the same trial was run with another recipe.
     """
-    last: dict[tuple[str, str], dict[str, str]] = {}
-    completed: dict[tuple[str, str], dict[str, str]] = {}
+    keys = [a.key for a in plan.axes]
+    last: dict[tuple, dict[str, str]] = {}
+    completed: dict[tuple, dict[str, str]] = {}
     for r in rows:
-        k = (r["point"], r["seed"])
+        k = _row_key(r, keys)
         last[k] = r
         if r["status"] == "completed":
             completed[k] = r
     todo, done = [], 0
     for spec in plan.trials:
-        k = (spec.point_id, str(spec.seed))
+        k = _row_key({**spec.point, "seed": spec.seed}, keys)
         if k in completed:
             if completed[k]["recipe_sha"] != spec.recipe_sha:
                 raise InputError(
@@ -873,10 +894,9 @@ def run_sweep(
     if lock is not None:
         lock.close()
     rows = trials.read()
-    latest: dict[tuple[str, str], str] = {}
-    for r in rows:
-        latest[(r["point"], r["seed"])] = r["status"]
-    wanted = [latest.get((s.point_id, str(s.seed))) for s in plan.trials]
+    keys = [a.key for a in plan.axes]
+    latest = {_row_key(r, keys): r["status"] for r in rows}
+    wanted = [latest.get(_row_key({**s.point, "seed": s.seed}, keys)) for s in plan.trials]
     n_ok = sum(st == "completed" for st in wanted)
     n_failed = sum(st is not None and st != "completed" for st in wanted)
     if figure and n_ok:

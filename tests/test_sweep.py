@@ -107,6 +107,7 @@ def test_parse_grid_lists_ranges_and_canonical_numbers():
         ("reservoir.input_bias=0:1:0", "step must not be 0"),
         ("reservoir.input_bias=1:0:0.1", "away from stop"),
         ("reservoir.input_bias=0.1,0.10", "given twice"),
+        ("reservoir.input_bias=0,0.0", "given twice"),
         ("reservoir.input_bias=0.1,,0.2", "empty value"),
         ("run.seed=0,1", "--trials"),
         ("reservoir..x=1", "dotted recipe key"),
@@ -261,6 +262,25 @@ def test_a_trial_whose_worker_dies_is_run_again(tmp_path, cluster):
     assert code == 0
     assert [r["status"] for r in read_rows(out)] == ["completed", "completed"]
     assert all(Path(t.run_dir + ".died").exists() for t in plan.trials)
+
+
+def _must_not_run(spec: TrialSpec) -> dict:
+    raise AssertionError(f"{spec.name} was run again")
+
+
+def test_resume_matches_grid_values_not_their_spelling(tmp_path):
+    out = tmp_path / "s"
+    first = plan_sweep(None, ["reservoir.input_bias=0:0.5:0.5"], out, trials=2)
+    assert [t.point["reservoir.input_bias"] for t in first.trials[::2]] == ["0.0", "0.5"]
+    assert run_sweep(first, workers=0, quiet=True, figure=False, trial_fn=_row) == 0
+    # the same values written as a list ("0" is 0.0): nothing to run again
+    again = plan_sweep(None, ["reservoir.input_bias=0,0.50"], out, trials=2)
+    assert run_sweep(again, workers=0, quiet=True, figure=False, trial_fn=_must_not_run) == 0
+    assert len(read_rows(out)) == 4
+    # one more seed runs only the new trials
+    more = plan_sweep(None, ["reservoir.input_bias=0,0.5"], out, trials=3)
+    assert run_sweep(more, workers=0, quiet=True, figure=False, trial_fn=_row) == 0
+    assert sorted(r["seed"] for r in read_rows(out)) == ["0", "0", "1", "1", "2", "2"]
 
 
 def _row_noting_threads(spec: TrialSpec) -> dict:
