@@ -199,16 +199,15 @@ def _lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
 
 def _alone_rate(recipe: Any, seeds: list[int], out: Any) -> float:
     """Aggregate steps/s of ``seeds`` trained one after another, each as ``labrl run`` does."""
-    from labrl.backend import get_backend
     from labrl.lockstep import trial_recipe
-    from labrl.loop import Seeds, train
+    from labrl.loop import make_backend, train
     from labrl.runs import RunDirectory
 
     t0, steps = time.perf_counter(), 0
     for s in seeds:
         r = trial_recipe(recipe, s)
         d = RunDirectory.create(out, f"s{s}")
-        be = get_backend(r.backend.kind).from_recipe(r, Seeds(s).backend())
+        be = make_backend(r)
         be.open()
         try:
             train(r, be, d)

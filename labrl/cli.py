@@ -24,7 +24,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from labrl.backend import ReservoirBackend, get_backend
+from labrl.backend import ReservoirBackend
 from labrl.errors import DivergenceError, Error, InputError, InstrumentError
 from labrl.recipe import Recipe, load_recipe
 
@@ -129,13 +129,6 @@ class EpisodeProgress:
 
 
 # -- shared run plumbing --------------------------------------------------------
-def _backend_for(recipe: Recipe) -> ReservoirBackend:
-    from labrl.loop import Seeds
-
-    cls = get_backend(recipe.backend.kind)
-    return cls.from_recipe(recipe, Seeds(recipe.run.seed).backend())
-
-
 def _finish(run_dir: Any, recipe: Recipe, status: str, **extra: Any) -> dict[str, Any]:
     """Write summary.json and rewards.png from what episodes.csv holds."""
     from labrl.loop import reward_threshold, summary_of
@@ -184,11 +177,11 @@ def run_with_cleanup(
     off), then summary.json and rewards.png are written. Prints nothing but
     the progress display; :func:`execute` reports the outcome.
     """
-    from labrl.loop import make_env
+    from labrl.loop import make_backend, make_env
     from labrl.runs import RunDirectory
 
     make_env(recipe).close()  # a bad task id or space is an input error: fail before anything
-    backend = _backend_for(recipe)
+    backend = make_backend(recipe)
     status, code, message, summary = "completed", 0, None, None
     with sigterm_as_interrupt():
         try:

@@ -119,6 +119,13 @@ class Seeds:
         return int(ss.generate_state(1)[0])
 
 
+def make_backend(recipe: Recipe) -> ReservoirBackend:
+    """The recipe's reservoir (not yet opened), seeded from ``run.seed``."""
+    from labrl.backend import get_backend
+
+    return get_backend(recipe.backend.kind).from_recipe(recipe, Seeds(recipe.run.seed).backend())
+
+
 def make_learner(
     recipe: Recipe, seeds: Seeds, n_actions: int, n_nodes: int
 ) -> tuple[LinearQAgent, ReplayMemory]:

@@ -220,6 +220,11 @@ class TrialSpec:
     def name(self) -> str:
         return f"{self.point_id}-seed{self.seed}"
 
+    @property
+    def row_values(self) -> dict[str, Any]:
+        """Grid values and seed, as in this trial's trials.csv row."""
+        return {**self.point, "seed": self.seed}
+
 
 @dataclass
 class SweepPlan:
@@ -590,7 +595,7 @@ def _todo(plan: SweepPlan, rows: list[dict[str, str]]) -> tuple[list[TrialSpec],
             completed[k] = r
     todo, done = [], 0
     for spec in plan.trials:
-        k = _row_key({**spec.point, "seed": spec.seed}, keys)
+        k = _row_key(spec.row_values, keys)
         if k in completed:
             if completed[k]["recipe_sha"] != spec.recipe_sha:
                 raise InputError(
@@ -896,7 +901,7 @@ def run_sweep(
     rows = trials.read()
     keys = [a.key for a in plan.axes]
     latest = {_row_key(r, keys): r["status"] for r in rows}
-    wanted = [latest.get(_row_key({**s.point, "seed": s.seed}, keys)) for s in plan.trials]
+    wanted = [latest.get(_row_key(s.row_values, keys)) for s in plan.trials]
     n_ok = sum(st == "completed" for st in wanted)
     n_failed = sum(st is not None and st != "completed" for st in wanted)
     if figure and n_ok:
