@@ -3,10 +3,9 @@
 # the feedback strength kappa = 0, 0.1, ..., 1.5 for b = 0.9, 0.7, 0.5;
 # 10 trials (seeds 0-9) of 1000 episodes per point: 480 trials.
 # Paper: best near kappa = 1, worse above 1; b = 0.5 flat near -200.
-# KAPPA_GRID=0:1.5:0.3,0.8,1.0,1.1,1.3,1.4 runs the part REPRODUCTION.md reports
-# (330 trials, about 2 hours here); the full grid needs about 3 hours. Every part goes
-# into the same folder, and a sweep skips the trials done there, so the grid can
-# be run in parts.
+# The full grid took 2.5 hours here (2 cores). KAPPA_GRID=0:1.5:0.3 (for example)
+# runs part of it; every part goes into the same folder, and a sweep skips the
+# trials done there, so the grid can be run in parts.
 source "$(dirname "$0")/common.sh"
 kappa_grid=${KAPPA_GRID:-0:1.5:0.1}
 out=$RESULTS/fig5b
