@@ -91,7 +91,8 @@ def _train_many(
     on_episode: TrialCallback | None,
 ) -> list[dict[str, Any]]:
     ag, run = recipe.agent, recipe.run
-    encoder = make_encoder(recipe, envs[0])
+    # one encoder per trial: with reservoir.mask_seed null each seed has its own mask
+    encoders = [make_encoder(r, env) for r, env in zip(recipes, envs, strict=True)]
     n_actions = int(envs[0].action_space.n)
     reservoirs = get_backend(recipe.backend.kind).lockstep(
         recipe, [s.backend() for s in trial_seeds]
@@ -151,7 +152,7 @@ def _train_many(
                     obs, rewards[i], term, truncated, _ = envs[i].step(int(actions[i]))
                     ended[i] = term or truncated
                     terminated[i] = stored_terminated(term, truncated, ag.bootstrap_truncated)
-                U[i] = encoder.encode(obs)
+                U[i] = encoders[i].encode(obs)
             v_next = reservoirs.respond_rows(U[rows], rows)
 
             learners = []
@@ -199,7 +200,7 @@ def _train_many(
                 if last:
                     save_resume_state(
                         run_dirs[i], int(episode[i]), int(total_steps[i]), agents[i],
-                        memories[i], reservoirs.member_state(i), encoder,
+                        memories[i], reservoirs.member_state(i), encoders[i],
                     )  # fmt: skip
                     finished.append(i)
                 else:

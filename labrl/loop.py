@@ -71,13 +71,15 @@ def make_env(recipe: Recipe) -> gym.Env:
 
 
 def make_encoder(recipe: Recipe, env: gym.Env) -> InputEncoder:
-    """Eq. (1) for this task: bounds from the recipe or the task, mask from ``mask_seed``."""
+    """Eq. (1) for this task: bounds from the recipe or the task, mask from ``mask_seed``
+    (null: from ``run.seed``, so every seed of a sweep has its own mask)."""
     space = env.observation_space
     low, high = observation_bounds(
         recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
     )
     res = recipe.reservoir
-    mask = make_mask(low.size, res.nodes, res.mask_seed)
+    mask_seed = res.mask_seed if res.mask_seed is not None else Seeds(recipe.run.seed).mask_seed()
+    mask = make_mask(low.size, res.nodes, mask_seed)
     return InputEncoder(mask, res.input_scale, res.input_bias, low, high)
 
 
@@ -112,6 +114,10 @@ class Seeds:
 
     def backend(self) -> np.random.Generator:
         return self.generator(2)
+
+    def mask_seed(self) -> int:
+        """Seed of the input mask when ``reservoir.mask_seed`` is null (a mask per run seed)."""
+        return int(np.random.SeedSequence(self.seed, spawn_key=(4,)).generate_state(1)[0])
 
     def env_reset_seed(self, episode: int) -> int:
         """Seed of ``env.reset`` for episode ``episode``, so any episode can be replayed."""

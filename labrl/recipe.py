@@ -80,7 +80,11 @@ class ReservoirSection(Section):
     input_bias: float = Field(
         0.95, ge=-100, le=100, description="b of Eq. (1), model units (MZM phase (pi/4) u)"
     )
-    mask_seed: int = Field(0, ge=0, description="seed of the (N_s+1) x N input mask")
+    mask_seed: int | None = Field(
+        0,
+        ge=0,
+        description="seed of the (N_s+1) x N input mask; null: one mask per run.seed",
+    )
 
     @property
     def input_period_ns(self) -> float:

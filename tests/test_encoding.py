@@ -55,3 +55,25 @@ def test_encode_clips_out_of_bounds_and_bias_alone_at_zero_scale():
     assert np.allclose(enc.encode(np.array([7.0])), enc.encode(np.array([1.0])))
     zero = InputEncoder(mask, 0.0, 0.5, np.array([0.0]), np.array([1.0]))
     assert np.allclose(zero.encode(np.array([0.3])), 0.5 * mask[1])
+
+
+def test_null_mask_seed_draws_one_mask_per_run_seed():
+    """reservoir.mask_seed null: the mask follows run.seed; an integer fixes it for every seed."""
+    from labrl.loop import make_encoder, make_env
+    from labrl.recipe import load_recipe
+
+    def mask(*overrides: str) -> np.ndarray:
+        recipe = load_recipe(None, list(overrides))
+        env = make_env(recipe)
+        try:
+            return make_encoder(recipe, env).mask
+        finally:
+            env.close()
+
+    per_seed = [mask("reservoir.mask_seed=null", f"run.seed={s}") for s in (0, 1, 0)]
+    assert not np.array_equal(per_seed[0], per_seed[1])
+    assert np.array_equal(per_seed[0], per_seed[2])
+    assert not np.array_equal(per_seed[0], mask("run.seed=0"))  # not mask_seed 0's mask
+    fixed = [mask("reservoir.mask_seed=3", f"run.seed={s}") for s in (0, 1)]
+    assert np.array_equal(fixed[0], fixed[1])
+    assert np.array_equal(fixed[0], make_mask(fixed[0].shape[0] - 1, fixed[0].shape[1], 3))

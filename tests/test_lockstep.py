@@ -61,8 +61,18 @@ MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "ru
 
 @pytest.mark.parametrize(
     "overrides",
-    [["run.episodes=25"], MOUNTAINCAR, [*MOUNTAINCAR, "agent.bootstrap_truncated=false"]],
-    ids=["cartpole-2-actions", "mountaincar-3", "mountaincar-time-limit-terminal"],
+    [
+        ["run.episodes=25"],
+        ["run.episodes=25", "reservoir.mask_seed=null"],
+        MOUNTAINCAR,
+        [*MOUNTAINCAR, "agent.bootstrap_truncated=false"],
+    ],
+    ids=[
+        "cartpole-2-actions",
+        "cartpole-mask-per-seed",
+        "mountaincar-3",
+        "mountaincar-time-limit-terminal",
+    ],
 )
 def test_train_many_equals_each_seed_alone(tmp_path, overrides):
     recipe = load_recipe(None, [*overrides, "run.state_interval_s=0"])
