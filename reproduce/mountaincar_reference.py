@@ -24,7 +24,6 @@ import gymnasium as gym
 import numpy as np
 
 LEFT, RIGHT = 0, 2
-EPISODE_STEPS = 200
 
 
 def play(policy, episodes: int) -> np.ndarray:
@@ -33,12 +32,11 @@ def play(policy, episodes: int) -> np.ndarray:
     returns = np.empty(episodes)
     for i in range(episodes):
         (p, v), _ = env.reset(seed=i)
-        total = 0.0
-        for _ in range(EPISODE_STEPS):
+        total, done = 0.0, False
+        while not done:  # gymnasium's 200-step time limit ends every episode
             (p, v), reward, terminated, truncated, _ = env.step(policy(p, v))
             total += reward
-            if terminated or truncated:
-                break
+            done = terminated or truncated
         returns[i] = total
     env.close()
     return returns
