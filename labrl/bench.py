@@ -93,14 +93,13 @@ def training_throughput(
     """Environment steps per second of full training steps (encode, respond, act, step,
     store, Eq. (4)), with the replay memory full, outside any run-directory I/O."""
     from labrl.agent import epsilon_at
-    from labrl.backend import get_backend
-    from labrl.loop import Seeds, make_encoder, make_env, make_learner, play_episode
+    from labrl.loop import Seeds, make_backend, make_encoder, make_env, make_learner, play_episode
     from labrl.recipe import load_recipe
 
     recipe = load_recipe(None, overrides)
-    seeds = Seeds(0)
+    seeds = Seeds(recipe.run.seed)
     env = make_env(recipe)
-    backend = get_backend(recipe.backend.kind).from_recipe(recipe, seeds.backend())
+    backend = make_backend(recipe)
     backend.open()
     try:
         encoder = make_encoder(recipe, env)
@@ -199,19 +198,12 @@ def _lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
 
 def _alone_rate(recipe: Any, seeds: list[int], out: Any) -> float:
     """Aggregate steps/s of ``seeds`` trained one after another, each as ``labrl run`` does."""
-    from labrl.lockstep import trial_recipe
-    from labrl.loop import make_backend, train
+    from labrl.lockstep import train_alone
     from labrl.runs import RunDirectory
 
     t0, steps = time.perf_counter(), 0
     for s in seeds:
-        r = trial_recipe(recipe, s)
         d = RunDirectory.create(out, f"s{s}")
-        be = make_backend(r)
-        be.open()
-        try:
-            train(r, be, d)
-        finally:
-            be.close()
+        train_alone(recipe, s, d)
         steps += int(d.read_episodes()[-1]["total_steps"])
     return steps / (time.perf_counter() - t0)

@@ -20,17 +20,19 @@ import numba
 import numpy as np
 
 from labrl.agent import LinearQAgent, epsilon_at, initial_weights
-from labrl.backend import get_backend
+from labrl.backend import ReservoirBackend, get_backend
 from labrl.errors import InputError
 from labrl.loop import (
     Seeds,
     episode_row,
+    make_backend,
     make_encoder,
     make_env,
     save_resume_state,
     standard_score,
     stored_terminated,
     summary_of,
+    train,
 )
 from labrl.recipe import Recipe, validate_recipe
 from labrl.replay import ReplayBank
@@ -49,6 +51,15 @@ def trial_recipe(recipe: Recipe, seed: int) -> Recipe:
     data = recipe.model_dump(mode="json")
     data["run"]["seed"] = seed
     return validate_recipe(data, recipe.source)
+
+
+def train_alone(recipe: Recipe, seed: int, run_dir: RunDirectory) -> ReservoirBackend:
+    """Seed ``seed`` of ``recipe`` trained as a single run, what its lockstep trial must
+    equal; returns the (closed) backend, whose state the lockstep trial's should match."""
+    r = trial_recipe(recipe, seed)
+    with make_backend(r) as backend:
+        train(r, backend, run_dir)
+    return backend
 
 
 def train_many(

@@ -242,6 +242,15 @@ class SweepPlan:
     def columns(self) -> list[str]:
         return [*LEAD_COLUMNS, *(a.key for a in self.axes), *TAIL_COLUMNS]
 
+    def row_key(self, values: dict[str, Any]) -> tuple:
+        """(grid values by identity, seed) of a trials.csv row or a trial's ``row_values``.
+
+        Matching by value, not by the point's name, lets ``--grid x=0,0.3`` find the
+        trials that ``--grid x=0:0.3:0.3`` (values ``0.0``, ``0.3``) completed.
+        """
+        axes = (grid_value_key(str(values.get(a.key, ""))) for a in self.axes)
+        return (*axes, str(values["seed"]))
+
 
 def recipe_sha(recipe: Recipe) -> str:
     """Short digest of the fully resolved recipe: a trial is the same trial iff it matches."""
@@ -570,32 +579,22 @@ def grid_value_key(text: str) -> str:
     return repr(value)
 
 
-def _row_key(values: dict[str, Any], keys: list[str]) -> tuple:
-    """(grid values by identity, seed) of a trials.csv row or a planned trial.
-
-    Matching by value, not by the point's name, lets ``--grid x=0,0.3`` find the
-    trials that ``--grid x=0:0.3:0.3`` (values ``0.0``, ``0.3``) completed.
-    """
-    return (*(grid_value_key(str(values.get(k, ""))) for k in keys), str(values["seed"]))
-
-
 def _todo(plan: SweepPlan, rows: list[dict[str, str]]) -> tuple[list[TrialSpec], int]:
     """Trials still to run (and how many are done), from the rows already recorded.
 
     Raises:
         InputError: a completed row of the same trial was run with another recipe.
     """
-    keys = [a.key for a in plan.axes]
     last: dict[tuple, dict[str, str]] = {}
     completed: dict[tuple, dict[str, str]] = {}
     for r in rows:
-        k = _row_key(r, keys)
+        k = plan.row_key(r)
         last[k] = r
         if r["status"] == "completed":
             completed[k] = r
     todo, done = [], 0
     for spec in plan.trials:
-        k = _row_key(spec.row_values, keys)
+        k = plan.row_key(spec.row_values)
         if k in completed:
             if completed[k]["recipe_sha"] != spec.recipe_sha:
                 raise InputError(
@@ -899,9 +898,8 @@ def run_sweep(
     if lock is not None:
         lock.close()
     rows = trials.read()
-    keys = [a.key for a in plan.axes]
-    latest = {_row_key(r, keys): r["status"] for r in rows}
-    wanted = [latest.get(_row_key(s.row_values, keys)) for s in plan.trials]
+    latest = {plan.row_key(r): r["status"] for r in rows}
+    wanted = [latest.get(plan.row_key(s.row_values)) for s in plan.trials]
     n_ok = sum(st == "completed" for st in wanted)
     n_failed = sum(st is not None and st != "completed" for st in wanted)
     if figure and n_ok:

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labrl.lockstep import train_many, trial_recipe
-from labrl.loop import make_backend, train
+from labrl.lockstep import train_alone, train_many
 from labrl.recipe import load_recipe
 from labrl.runs import RunDirectory
 from labrl.update_kernel import (
@@ -21,15 +20,10 @@ def without_timing(rows):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
-def train_alone(tmp_path, recipe, seed):
+def train_alone_in(tmp_path, recipe, seed):
     """Train ``seed`` of ``recipe`` as a single run; returns its directory and (closed) backend."""
-    r = trial_recipe(recipe, seed)
     alone = RunDirectory.create(tmp_path / "alone", f"s{seed}")
-    be = make_backend(r)
-    be.open()
-    train(r, be, alone)
-    be.close()
-    return alone, be
+    return alone, train_alone(recipe, seed, alone)
 
 
 @pytest.mark.parametrize(
@@ -82,7 +76,7 @@ def test_train_many_equals_each_seed_alone(tmp_path, overrides):
     summaries = train_many(recipe, seeds, dirs)
     assert [s["status"] for s in summaries] == ["completed"] * 3
     for s, d in zip(seeds, dirs, strict=True):
-        alone, _ = train_alone(tmp_path, recipe, s)
+        alone, _ = train_alone_in(tmp_path, recipe, s)
         assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
         assert np.array_equal(d.load_checkpoint(last)[1], alone.load_checkpoint(last)[1])
         assert d.read_summary()["episodes"] == last
@@ -111,7 +105,7 @@ def test_dde_lockstep_equals_each_seed_alone(tmp_path, extra):
     dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
     train_many(recipe, seeds, dirs)
     for s, d in zip(seeds, dirs, strict=True):
-        alone, be = train_alone(tmp_path, recipe, s)
+        alone, be = train_alone_in(tmp_path, recipe, s)
         assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
         assert np.array_equal(d.load_checkpoint(3)[1], alone.load_checkpoint(3)[1])
         # the saved state resumes as a single run would
