@@ -93,8 +93,9 @@ def training_throughput(
     """Environment steps per second of full training steps (encode, respond, act, step,
     store, Eq. (4)), with the replay memory full, outside any run-directory I/O."""
     from labrl.agent import epsilon_at
-    from labrl.loop import Seeds, make_backend, make_encoder, make_env, make_learner, play_episode
+    from labrl.loop import Seeds, make_backend, make_encoder, make_learner, play_episode
     from labrl.recipe import load_recipe
+    from labrl.task import make_env
 
     recipe = load_recipe(None, overrides)
     seeds = Seeds(recipe.run.seed)

@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import functools
 import json
-import signal
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
+from collections.abc import Callable
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
@@ -25,7 +22,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from labrl.backend import ReservoirBackend
-from labrl.errors import DivergenceError, Error, InputError, InstrumentError
+from labrl.errors import Error, InputError
+from labrl.lifecycle import run_with_cleanup
 from labrl.recipe import Recipe, load_recipe
 
 COMMAND_GROUP = "labrl.commands"
@@ -40,10 +38,6 @@ err_console = Console(stderr=True)
 console = Console()
 
 F = TypeVar("F", bound=Callable[..., Any])
-
-
-class Interrupted(KeyboardInterrupt):
-    """Raised by the SIGTERM handler so a terminated run unwinds like Ctrl-C."""
 
 
 def fail(exc: Error) -> typer.Exit:
@@ -66,24 +60,6 @@ def reports_errors(fn: F) -> F:
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
-
-
-@contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """While inside, SIGTERM raises :class:`Interrupted` (cleanup runs as for Ctrl-C)."""
-
-    def handler(signum: int, frame: object) -> None:
-        raise Interrupted(f"signal {signum}")
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 # -- progress -------------------------------------------------------------------
@@ -128,97 +104,20 @@ class EpisodeProgress:
         self.progress.update(self.task, completed=int(row["episode"]), stats=stats)
 
 
-# -- shared run plumbing --------------------------------------------------------
-def _finish(run_dir: Any, recipe: Recipe, status: str, **extra: Any) -> dict[str, Any]:
-    """Write summary.json and rewards.png from what episodes.csv holds."""
-    from labrl.loop import reward_threshold, summary_of
-    from labrl.plots import plot_rewards
-
-    summary = summary_of(recipe, run_dir, status=status, **extra)
-    run_dir.write_summary(summary)
-    returns = run_dir.returns()
-    if returns.size:
-        plot_rewards(
-            [(run_dir.path.name, returns)],
-            run_dir.plot_path,
-            title=f"{recipe.env.id} on {recipe.backend.kind} ({run_dir.path.name})",
-            threshold=reward_threshold(recipe.env.id),
-        )
-    return summary
-
-
-@dataclass
-class Outcome:
-    """How a run ended: exit code, summary status, the message to report, its directory."""
-
-    code: int
-    status: str
-    message: str | None
-    run_dir: Any
-    summary: dict[str, Any] | None = None
-
-
-def run_with_cleanup(
+# -- reporting a run -----------------------------------------------------------
+def execute(
     recipe: Recipe,
     out: Path,
     quiet: bool,
-    body: Callable[[ReservoirBackend, Any, Callable[[dict], None]], dict[str, Any]],
-    run_dir: Any = None,
-    name: str | None = None,
-    meta: dict[str, Any] | None = None,
+    body: Callable[..., Any],
     done: int = 0,
     total: int | None = None,
-) -> Outcome:
-    """Open the backend, make the run directory, run ``body``, and clean up on every path.
-
-    The backend is opened before the run directory exists, so an instrument
-    that cannot be reached leaves nothing behind. Whatever happens next
-    (end, exception, Ctrl-C, SIGTERM) the backend is closed first (outputs
-    off), then summary.json and rewards.png are written. Prints nothing but
-    the progress display; :func:`execute` reports the outcome.
-    """
-    from labrl.loop import make_backend, make_env
-    from labrl.runs import RunDirectory
-
-    make_env(recipe).close()  # a bad task id or space is an input error: fail before anything
-    backend = make_backend(recipe)
-    status, code, message, summary = "completed", 0, None, None
-    with sigterm_as_interrupt():
-        try:
-            backend.open()
-            if run_dir is None:
-                run_dir = RunDirectory.create(out, name or recipe.name)
-                run_dir.write_recipe(recipe.to_yaml())
-            run_dir.write_meta(
-                {"seed": recipe.run.seed, "backend": backend.describe(), **(meta or {})}
-            )
-            with EpisodeProgress(total or recipe.run.episodes, done, quiet) as progress:
-                body(backend, run_dir, progress)
-        except KeyboardInterrupt:
-            status, code, message = "interrupted", 130, "interrupted; the run can be resumed"
-        except DivergenceError as exc:
-            status, code, message = "diverged", 1, str(exc)
-        except InstrumentError as exc:
-            status, code, message = "failed", 1, f"instrument fault: {exc}"
-        except Error as exc:
-            status, code, message = "failed", exc.exit_code, str(exc)
-        except Exception as exc:
-            status, code, message = "failed", 1, f"{type(exc).__name__}: {exc}"
-            if run_dir is None:
-                backend.close()
-                raise
-        finally:
-            try:
-                backend.close()
-            finally:
-                if run_dir is not None:
-                    summary = _finish(run_dir, recipe, status)
-    return Outcome(code, status, message, run_dir, summary)
-
-
-def execute(recipe: Recipe, out: Path, quiet: bool, body: Callable[..., Any], **kw: Any) -> int:
-    """:func:`run_with_cleanup`, then report the message and the summary; returns the exit code."""
-    outcome = run_with_cleanup(recipe, out, quiet, body, **kw)
+    **kw: Any,
+) -> int:
+    """:func:`labrl.lifecycle.run_with_cleanup` with a progress display, then report the
+    message and the summary; returns the exit code."""
+    progress = EpisodeProgress(total or recipe.run.episodes, done, quiet)
+    outcome = run_with_cleanup(recipe, out, body, progress=progress, **kw)
     run_dir = outcome.run_dir
     if outcome.message:
         where = f" ({run_dir.path})" if run_dir is not None else ""
@@ -362,9 +261,9 @@ def plot(
     title: Annotated[str | None, typer.Option(help="figure title")] = None,
 ) -> None:
     """Reward per episode with the 100-episode moving average, one or several runs overlaid."""
-    from labrl.loop import reward_threshold
     from labrl.plots import plot_rewards
     from labrl.runs import RunDirectory
+    from labrl.task import reward_threshold
 
     dirs = [RunDirectory.open(p) for p in run_dirs]
     recipes = [load_recipe(d.recipe_path) for d in dirs]

@@ -27,9 +27,7 @@ from labrl.loop import (
     episode_row,
     make_backend,
     make_encoder,
-    make_env,
     save_resume_state,
-    standard_score,
     stored_terminated,
     summary_of,
     train,
@@ -37,6 +35,7 @@ from labrl.loop import (
 from labrl.recipe import Recipe, validate_recipe
 from labrl.replay import ReplayBank
 from labrl.runs import RunDirectory
+from labrl.task import make_env, standard_score
 from labrl.update_kernel import (
     all_finite,
     sequential_update_many,

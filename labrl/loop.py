@@ -19,7 +19,6 @@ Per step (Algorithm 1)::
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -29,47 +28,17 @@ import numpy as np
 
 from labrl.agent import LinearQAgent, epsilon_at, initial_weights
 from labrl.backend import ReservoirBackend
-from labrl.encoding import InputEncoder, make_mask, observation_bounds, task_family
+from labrl.encoding import InputEncoder, make_mask, observation_bounds
 from labrl.errors import DivergenceError, InputError
 from labrl.recipe import AgentSection, Recipe
 from labrl.replay import ReplayMemory
-from labrl.runs import EPISODE_COLUMNS, RunDirectory, moving_average, summarise
+from labrl.runs import EPISODE_COLUMNS, RunDirectory, summarise
+from labrl.task import make_env, reward_threshold, standard_score
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 
 
-# -- the task -----------------------------------------------------------------
-def make_env(recipe: Recipe) -> gym.Env:
-    """``gymnasium.make(env.id, **env.kwargs)``, checked: Box observations, Discrete actions."""
-    env_id = recipe.env.id
-    try:
-        with warnings.catch_warnings():
-            # The paper's tasks are the v0 versions; gymnasium flags them as out of date.
-            warnings.filterwarnings("ignore", message=".*is out of date.*")
-            env = gym.make(env_id, **recipe.env.kwargs)
-    except gym.error.Error as exc:
-        raise InputError(f"env.id: cannot make task {env_id!r}: {exc}") from None
-    except TypeError as exc:
-        raise InputError(f"env.kwargs: {env_id} does not accept them: {exc}") from None
-    except ImportError as exc:
-        raise InputError(
-            f"env.id: task {env_id!r} needs a package that is missing: {exc}"
-        ) from None
-    if not isinstance(env.action_space, gym.spaces.Discrete):
-        env.close()
-        raise InputError(
-            f"env.id: {env_id} has a {type(env.action_space).__name__} action space; "
-            "the linear Q readout needs a Discrete one"
-        )
-    if not isinstance(env.observation_space, gym.spaces.Box):
-        env.close()
-        raise InputError(
-            f"env.id: {env_id} has a {type(env.observation_space).__name__} observation "
-            "space; a Box is needed"
-        )
-    return env
-
-
+# -- the task's input ---------------------------------------------------------------
 def make_encoder(recipe: Recipe, env: gym.Env) -> InputEncoder:
     """Eq. (1) for this task: bounds from the recipe or the task, mask from ``mask_seed``
     (null: from ``run.seed``, so every seed of a sweep has its own mask)."""
@@ -81,20 +50,6 @@ def make_encoder(recipe: Recipe, env: gym.Env) -> InputEncoder:
     mask_seed = res.mask_seed if res.mask_seed is not None else Seeds(recipe.run.seed).mask_seed()
     mask = make_mask(low.size, res.nodes, mask_seed)
     return InputEncoder(mask, res.input_scale, res.input_bias, low, high)
-
-
-def standard_score(env_id: str) -> Callable[[int, float], float]:
-    """The task's standard score of an episode from (steps, summed training reward).
-
-    CartPole: steps balanced (whatever reward shaping trains); MountainCar:
-    -steps. Other tasks: the summed reward as the environment gives it.
-    """
-    family = task_family(env_id)
-    if family == "CartPole":
-        return lambda steps, reward: float(steps)
-    if family == "MountainCar":
-        return lambda steps, reward: -float(steps)
-    return lambda steps, reward: float(reward)
 
 
 @dataclass
@@ -359,14 +314,6 @@ def evaluate(
     return summary_of(recipe, run_dir, status="completed")
 
 
-def reward_threshold(env_id: str) -> float | None:
-    """gymnasium's reward_threshold of the task (CartPole-v0 195, MountainCar-v0 -110)."""
-    try:
-        return gym.spec(env_id).reward_threshold
-    except gym.error.Error:
-        return None
-
-
 def summary_of(recipe: Recipe, run_dir: RunDirectory, status: str, **extra: Any) -> dict[str, Any]:
     """summary.json content from the episodes recorded so far."""
     returns = run_dir.returns()
@@ -388,14 +335,12 @@ def ma100_last(returns: list[float]) -> float:
 
 
 __all__ = [
+    "Seeds",
     "evaluate",
+    "make_backend",
     "make_encoder",
-    "make_env",
-    "ma100_last",
-    "moving_average",
+    "make_learner",
     "play_episode",
-    "reward_threshold",
-    "standard_score",
     "summary_of",
     "train",
 ]

@@ -288,7 +288,7 @@ def plan_sweep(
         InputError: bad grid, seeds, or a point whose recipe does not validate.
     """
     from labrl.backend import get_backend, settings_key
-    from labrl.loop import make_env, reward_threshold
+    from labrl.task import make_env, reward_threshold
 
     axes = [parse_grid(g) for g in grid]
     keys = [a.key for a in axes]
@@ -418,7 +418,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
         "recipe_sha": spec.recipe_sha,
     }
     try:
-        from labrl.cli import run_with_cleanup
+        from labrl.lifecycle import run_with_cleanup
         from labrl.loop import train
 
         rec = load_recipe(spec.recipe, spec.overrides)
@@ -431,7 +431,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
             def body(be: Any, run_dir: Any, progress: Callable[[dict], None]) -> dict:
                 return train(rec, be, run_dir, on_episode=progress, resume=resume)
 
-            outcome = run_with_cleanup(rec, rd.path.parent, True, body, run_dir=rd, done=done)
+            outcome = run_with_cleanup(rec, rd.path.parent, body, run_dir=rd)
             code, message = outcome.code, outcome.message
             summary = outcome.summary or {}
         episodes = rd.read_episodes()
@@ -477,9 +477,9 @@ def run_trials_lockstep(specs: list[TrialSpec]) -> list[dict[str, Any]]:
     rows = [_base_row(s) for s in specs]
     try:
         from labrl.lockstep import train_many
-        from labrl.loop import reward_threshold
         from labrl.plots import plot_rewards
         from labrl.runs import RunDirectory
+        from labrl.task import reward_threshold
 
         recipes = [load_recipe(s.recipe, s.overrides) for s in specs]
         todo, dirs = [], []
@@ -850,7 +850,7 @@ def run_sweep(
     Returns:
         0 all trials completed, 1 some failed, 130 interrupted.
     """
-    from labrl.cli import sigterm_as_interrupt
+    from labrl.lifecycle import sigterm_as_interrupt
     from labrl.runs import atomic_write_text
 
     if lockstep > 1:

@@ -15,8 +15,9 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     if backend not in (None, "sim"):
         return {}
     from labrl.agent import LinearQAgent, initial_weights
-    from labrl.loop import make_encoder, make_env
+    from labrl.loop import make_encoder
     from labrl.recipe import load_recipe
+    from labrl.task import make_env
     from sim_backend.elm import SimBackend
 
     recipe = load_recipe(None)

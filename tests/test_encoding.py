@@ -59,8 +59,9 @@ def test_encode_clips_out_of_bounds_and_bias_alone_at_zero_scale():
 
 def test_null_mask_seed_draws_one_mask_per_run_seed():
     """reservoir.mask_seed null: the mask follows run.seed; an integer fixes it for every seed."""
-    from labrl.loop import make_encoder, make_env
+    from labrl.loop import make_encoder
     from labrl.recipe import load_recipe
+    from labrl.task import make_env
 
     def mask(*overrides: str) -> np.ndarray:
         recipe = load_recipe(None, list(overrides))

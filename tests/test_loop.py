@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from labrl.backend import get_backend
-from labrl.loop import Seeds, make_encoder, make_env, make_learner, play_episode
+from labrl.loop import Seeds, make_encoder, make_learner, play_episode
 from labrl.recipe import load_recipe
+from labrl.task import make_env
 
 
 @pytest.mark.parametrize("bootstrap_truncated", [True, False])

@@ -1,7 +1,7 @@
 """SCPI servers on loopback TCP that impersonate the experiment's two instruments.
 
 A Tektronix AWG70002A (:mod:`.awg`) and a DPO72304SX (:mod:`.scope`), coupled
-through the optical chain of the experiment (:mod:`.bench`: AWG channel 1 ->
+through the optical chain of the experiment (:mod:`.optical_bench`: AWG channel 1 ->
 amplifier -> MZM -> photodetector -> scope CH1, marker 1 -> scope CH2), so
 the ``awg-osc`` backend's drivers run end to end without hardware.
 
@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 from sim_backend.optics import OpticalChain
 
 from .awg import AwgInstrument
-from .bench import Bench, Play
 from .faults import FaultConfig
+from .optical_bench import OpticalBench, Play
 from .scope import ScopeInstrument
 from .transport import InstrumentServer
 
@@ -52,7 +52,7 @@ __all__ = [
 
 @dataclass
 class EmulatorConfig:
-    """Settings of an emulated bench (see the module docstring for each field)."""
+    """Settings of an emulated optical bench (see the module docstring for each field)."""
 
     host: str = "127.0.0.1"
     awg_port: int = 0
@@ -80,7 +80,7 @@ class EmulatorHandle:
     """
 
     config: EmulatorConfig
-    bench: Bench
+    optical_bench: OpticalBench
     awg: InstrumentServer
     scope: InstrumentServer
 
@@ -103,7 +103,7 @@ class EmulatorHandle:
 def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     """Start both servers (call ``close()`` on the handle to stop them)."""
     cfg = config or EmulatorConfig()
-    bench = Bench(
+    optical_bench = OpticalBench(
         cfg.chain,
         cable_delay_ns=cfg.cable_delay_ns,
         trigger_jitter_ps=cfg.trigger_jitter_ps,
@@ -111,9 +111,9 @@ def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
         scope_noise_v=cfg.scope_noise_v,
         seed=cfg.seed,
     )
-    awg_model = AwgInstrument(bench)
-    scope_model = ScopeInstrument(bench, arming_time_s=cfg.arming_time_s)
-    bench.scope = scope_model
+    awg_model = AwgInstrument(optical_bench)
+    scope_model = ScopeInstrument(optical_bench, arming_time_s=cfg.arming_time_s)
+    optical_bench.scope = scope_model
     awg = InstrumentServer(
         awg_model, cfg.host, cfg.awg_port, cfg.awg_faults, cfg.block_timeout_s, name="awg"
     )
@@ -129,7 +129,7 @@ def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     except OSError:
         awg.close()
         raise
-    return EmulatorHandle(cfg, bench, awg, scope)
+    return EmulatorHandle(cfg, optical_bench, awg, scope)
 
 
 @contextlib.contextmanager

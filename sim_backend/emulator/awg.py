@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bench import Bench, Play
+from .optical_bench import OpticalBench, Play
 from .scpi import Request, ScpiError, ScpiInstrument, ieee_block, nr3_awg
 
 SRATE_MIN_HZ = 1.49e3
@@ -74,13 +74,13 @@ class Channel:
 
 
 class AwgInstrument(ScpiInstrument):
-    """The AWG70002A model; ``bench`` receives its plays."""
+    """The AWG70002A model; ``optical_bench`` receives its plays."""
 
     idn = "TEKTRONIX,AWG70002A,B030597,FV:7.1.0170.0"
     options = "225"  # 25 GS/s sample rate option
 
-    def __init__(self, bench: Bench):
-        self.bench = bench
+    def __init__(self, optical_bench: OpticalBench):
+        self.optical_bench = optical_bench
         self.waveforms: dict[str, Waveform] = {}
         self.sample_rate_hz = SRATE_MAX_HZ
         self.channels = {1: Channel(), 2: Channel()}
@@ -123,9 +123,9 @@ class AwgInstrument(ScpiInstrument):
     def _set_run_state(self, state: int) -> None:
         self.run_state = state
         if state == 2:
-            self.bench.set_continuous(self._play(periodic=True))
+            self.optical_bench.set_continuous(self._play(periodic=True))
         else:
-            self.bench.set_continuous(None)
+            self.optical_bench.set_continuous(None)
 
     def _play(self, periodic: bool) -> Play | None:
         ch = self.channels[1]
@@ -283,7 +283,7 @@ class AwgInstrument(ScpiInstrument):
         ch = self._channel(r)
         ch.waveform = self._waveform(r.string(0)).name
         if self.run_state == 2:
-            self.bench.set_continuous(self._play(periodic=True))
+            self.optical_bench.set_continuous(self._play(periodic=True))
 
     def _casset_query(self, r: Request) -> str:
         ch = self._channel(r)
@@ -326,7 +326,7 @@ class AwgInstrument(ScpiInstrument):
         if play is None:
             return
         self.plays += 1
-        self.bench.play(play)
+        self.optical_bench.play(play)
         if ch.run_mode == "TCONtinuous":
             self._set_run_state(2)
 
@@ -334,7 +334,7 @@ class AwgInstrument(ScpiInstrument):
         r.expect(1)
         self._channel(r).output = r.boolean(0)
         if self.run_state == 2:
-            self.bench.set_continuous(self._play(periodic=True))
+            self.optical_bench.set_continuous(self._play(periodic=True))
 
     def _run(self, r: Request) -> None:
         r.expect(0)

@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bench import Bench, Play
+from .optical_bench import OpticalBench, Play
 from .scpi import (
     Raw,
     Request,
@@ -116,14 +116,14 @@ class Record:
 
 
 class ScopeInstrument(ScpiInstrument):
-    """The DPO72304SX model; ``bench`` delivers the AWG's plays through ``on_play``."""
+    """The DPO72304SX model; ``optical_bench`` delivers the AWG's plays through ``on_play``."""
 
     idn = "TEKTRONIX,DPO72304SX,B300100,CF:91.1CT FV:10.12.1 Build 3"
     events_need_esr = True
     supports_header = True
 
-    def __init__(self, bench: Bench, arming_time_s: float = 1e-3):
-        self.bench = bench
+    def __init__(self, optical_bench: OpticalBench, arming_time_s: float = 1e-3):
+        self.optical_bench = optical_bench
         self.arming_time_s = arming_time_s
         self.record: Record | None = None
         self.missed_triggers = 0
@@ -210,13 +210,13 @@ class ScopeInstrument(ScpiInstrument):
             self._advance(time.monotonic())
 
     def _try_acquire(self, play: Play, at: float) -> bool:
-        edge = self.bench.find_edge(
+        edge = self.optical_bench.find_edge(
             play, self._source_channel(), self._trigger_level(), self.trigger_slope
         )
         if edge is None:
             return False
-        jitter = float(self.bench.rng.normal(0.0, self.bench.trigger_jitter_s))
-        seed = int(self.bench.rng.integers(0, 2**63 - 1))
+        jitter = float(self.optical_bench.rng.normal(0.0, self.optical_bench.trigger_jitter_s))
+        seed = int(self.optical_bench.rng.integers(0, 2**63 - 1))
         self.acq_events.append(Acq(play, edge + jitter, seed))
         self.num_acq += 1
         if self.acq_mode == "AVErage" and len(self.acq_events) < self.num_avg:
@@ -241,7 +241,7 @@ class ScopeInstrument(ScpiInstrument):
 
     def _advance(self, now: float) -> None:
         """Catch up with a continuously playing AWG: it triggers as soon as the scope is READY."""
-        play = self.bench.continuous
+        play = self.optical_bench.continuous
         guard = 2 * max(self.num_avg, 1)
         while play is not None and self.running and self.ready_at <= now and guard > 0:
             guard -= 1
@@ -256,7 +256,7 @@ class ScopeInstrument(ScpiInstrument):
             if not self.operation_pending():
                 return
             timeout = 0.05
-            if self.bench.continuous is not None and self.ready_at > now:
+            if self.optical_bench.continuous is not None and self.ready_at > now:
                 timeout = min(timeout, self.ready_at - now)
             self.changed.wait(timeout)
             if conn is not None and conn.gone():
@@ -273,10 +273,10 @@ class ScopeInstrument(ScpiInstrument):
             return hit
         v = record.vertical[channel]
         t_rel = record.xzero_s + np.arange(record.length) / record.sample_rate_hz
-        sigma = self.bench.noise_volts(channel)
+        sigma = self.optical_bench.noise_volts(channel)
         acc = None
         for ev in record.events:
-            volts = self.bench.channel_volts(ev.play, channel, ev.t_trigger_s + t_rel)
+            volts = self.optical_bench.channel_volts(ev.play, channel, ev.t_trigger_s + t_rel)
             if sigma > 0:
                 rng = np.random.default_rng([ev.seed, channel])
                 volts = volts + rng.normal(0.0, sigma, size=volts.shape)

@@ -44,7 +44,7 @@ class Play:
     periodic: bool = False
 
 
-class Bench:
+class OpticalBench:
     """Couples the instruments: plays from the AWG become signals at the scope inputs."""
 
     def __init__(
