@@ -42,12 +42,13 @@ from drivers.scpi import (
     strict_range,
 )
 from labrl.errors import InstrumentError, SafetyError
+from labrl.instrument_limits import AWG_LIMITS, AWG_MODEL
 
 log = logging.getLogger(__name__)
 
 #: Instrument limits of the AWG70002A (AWG70000 specifications).
-AMPLITUDE_VPP = (0.25, 0.5)
-SAMPLE_RATE_HZ = (1.49e3, 25e9)
+AMPLITUDE_VPP = AWG_LIMITS[AWG_MODEL].amplitude_vpp
+SAMPLE_RATE_HZ = AWG_LIMITS[AWG_MODEL].sample_rate_hz
 #: Marker bits in ``WLISt:WAVeform:MARKer:DATA`` bytes.
 MARKER1_BIT = 6
 MARKER2_BIT = 7

@@ -31,6 +31,9 @@ from pydantic import (
 
 from labrl.backend import backend_names, get_backend, settings_key
 from labrl.errors import BackendUnavailable, RecipeError
+from labrl.instrument_limits import awg_amplitude_vpp
+
+AWG_VPP = awg_amplitude_vpp()
 
 
 class Section(BaseModel):
@@ -156,7 +159,10 @@ class SafetySection(Section):
     """Hardware limits, enforced before anything is sent."""
 
     max_awg_vpp: float = Field(
-        0.5, ge=0.25, le=0.5, description="AWG channel amplitude limit, Vpp (instrument: 0.25-0.5)"
+        AWG_VPP[1],
+        ge=AWG_VPP[0],
+        le=AWG_VPP[1],
+        description=f"AWG channel amplitude limit, Vpp (instrument: {AWG_VPP[0]}-{AWG_VPP[1]})",
     )
 
 

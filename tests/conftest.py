@@ -1,4 +1,4 @@
-"""Shared fixtures: a CLI runner, quick recipes, run-directory helpers."""
+"""Shared fixtures: a CLI runner, quick recipes, run-directory helpers, the emulator."""
 
 from __future__ import annotations
 
@@ -64,3 +64,31 @@ def open_visa(rm, resource: str, timeout_ms: int = 2000):
     return rm.open_resource(
         resource, read_termination="\n", write_termination="\n", timeout=timeout_ms
     )
+
+
+@pytest.fixture
+def emulator_config():
+    """The emulator's settings for the ``emu`` fixture; override it in a module to change them."""
+    from sim_backend.emulator import EmulatorConfig
+
+    return EmulatorConfig(seed=0)
+
+
+@pytest.fixture
+def emu(emulator_config):
+    """Both emulated instruments listening on loopback TCP for one test (pyvisa-py reaches them
+    over a real socket)."""
+    from sim_backend.emulator import running_emulator
+
+    with running_emulator(emulator_config) as handle:
+        yield handle
+
+
+def emulator_addresses(emu) -> list[str]:
+    """``--set`` options that point an ``awg-osc`` recipe at a running emulator."""
+    return [
+        "--set",
+        f"backend.awg_osc.awg.resource={emu.awg_resource}",
+        "--set",
+        f"backend.awg_osc.scope.resource={emu.scope_resource}",
+    ]
