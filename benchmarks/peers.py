@@ -1,4 +1,4 @@
-"""Peer comparison: labrl against Stable-Baselines3 PPO and DQN (issue 7, item 4).
+"""Peer comparison: labrl against Stable-Baselines3 PPO and DQN.
 
 One invocation per task trains every method on every seed, one run at a
 time (the machine has 2 cores; runs never overlap), and writes
@@ -10,9 +10,9 @@ time (the machine has 2 cores; runs never overlap), and writes
 
 Usage::
 
-    python benchmarks/peers.py --task CartPole-v0 --seeds 0 1 2 3 4 --out docs/benchmarks/
-    python benchmarks/peers.py --task MountainCar-v0 --seeds 0 1 2 3 4 --out docs/benchmarks/
-    python benchmarks/peers.py --task CartPole-v0 --quick --out /tmp/peers   # smoke test
+    python -m benchmarks.peers --task CartPole-v0 --seeds 0 1 2 3 4 --out docs/benchmarks/
+    python -m benchmarks.peers --task MountainCar-v0 --seeds 0 1 2 3 4 --out docs/benchmarks/
+    python -m benchmarks.peers --task CartPole-v0 --quick --out /tmp/peers   # smoke test
 
 The criterion is the same for every method (gymnasium's, as labrl's
 ``summary.json`` ``solved_at``): the 100-episode moving average of the
@@ -26,7 +26,7 @@ labrl runs through its own CLI (``labrl run RECIPE --seed S --episodes N
 --out DIR --quiet``) and is read back from ``episodes.csv``: its wall clock is
 the cumulative sum of ``wall_s``, the time inside episodes (per-episode
 checkpoint writes between episodes are not counted). A peer runs in a child
-process of this script (``--worker``); its wall clock starts when
+process (``python -m benchmarks.peers --worker``); its wall clock starts when
 ``model.learn()`` starts training (model and environment construction not
 counted) and every finished training episode's return and length come from
 SB3's ``Monitor`` wrapper, which sits inside any ``VecNormalize`` and so sees
@@ -67,8 +67,10 @@ from typing import Any
 
 import numpy as np
 
+from labrl.runs import moving_average
+
 WINDOW = 100  # episodes in the moving average of the criterion
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parent.parent  # the checkout: lab_configs/ and git revision
 
 # -- tasks ---------------------------------------------------------------------
 
@@ -168,15 +170,6 @@ ZOO: dict[tuple[str, str], dict[str, Any]] = {
 }
 
 # -- the criterion (shared by every method) ------------------------------------
-
-
-def moving_average(returns: np.ndarray, window: int = WINDOW) -> np.ndarray:
-    """Trailing mean over full windows: element k is the mean of returns[k .. k+window-1]."""
-    r = np.asarray(returns, dtype=np.float64)
-    if r.size < window:
-        return np.empty(0)
-    c = np.cumsum(np.concatenate([[0.0], r]))
-    return (c[window:] - c[:-window]) / window
 
 
 def solved_index(returns: np.ndarray, threshold: float, window: int = WINDOW) -> int | None:
@@ -341,7 +334,7 @@ def summarise(
             "budget": runs[0].budget,
             "steps_per_s": float(np.median(thr)) if thr else math.nan,
             "best_ma100": [
-                float(moving_average(r.curve.returns).max())
+                float(moving_average(r.curve.returns, WINDOW).max())
                 for r in good
                 if len(r.curve.returns) >= WINDOW
             ],
@@ -399,19 +392,19 @@ def markdown_tables(summary: dict[str, dict[str, Any]]) -> str:
 def plot(results: list[RunResult], task: Task, path: Path, title_note: str = "") -> None:
     """Moving average of training return against wall-clock seconds and env steps."""
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import matplotlib.ticker
+    from matplotlib.figure import Figure
 
     methods = list(dict.fromkeys(r.method for r in results))
-    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    cycle = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = dict(zip(methods, cycle, strict=False))
+    fig = Figure(figsize=(12, 4.5))
+    axes = fig.subplots(1, 2, sharey=True)
     labelled: set[str] = set()
     for r in results:
         if r.error is not None or len(r.curve.returns) < WINDOW:
             continue
-        ma = moving_average(r.curve.returns)
+        ma = moving_average(r.curve.returns, WINDOW)
         x_wall = r.curve.wall_cum_s[WINDOW - 1 :]
         x_steps = r.curve.steps_cum[WINDOW - 1 :]
         label = None if r.method in labelled else r.method
@@ -440,7 +433,6 @@ def plot(results: list[RunResult], task: Task, path: Path, title_note: str = "")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 # -- running labrl -------------------------------------------------------------
@@ -653,7 +645,7 @@ def run_peer(
     threads: int,
 ) -> RunResult:
     result = work / f"{algo}-s{seed}.json"
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", algo]
+    cmd = [sys.executable, "-m", "benchmarks.peers", "--worker", algo]
     cmd += ["--task", task.env_id, "--seeds", str(seed), "--result", str(result)]
     if steps:
         cmd += ["--peer-steps", str(steps)]
@@ -755,7 +747,9 @@ def write_outputs(doc: dict[str, Any], out: Path, suffix: str = "") -> str:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.peers", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--task", choices=sorted(TASKS), default=None, help="required unless --render")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 3 4")
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks"))
@@ -803,7 +797,7 @@ def main(argv: list[str] | None = None) -> int:
         print(write_outputs(doc, args.render.parent, name))
         return 0
     if args.task is None:
-        raise SystemExit("peers.py: --task is required (or --render FILE)")
+        raise SystemExit("benchmarks.peers: --task is required (or --render FILE)")
     task = TASKS[args.task]
     if args.worker:
         d = peer_worker(args.worker, task, args.seeds[0], args.peer_steps, args.full_budget)
@@ -817,7 +811,7 @@ def main(argv: list[str] | None = None) -> int:
     methods = args.methods or [*task.labrl, *PEERS]
     suffix = "_quick" if args.quick else ""
     args.out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/peers.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m benchmarks.peers " + " ".join(sys.argv[1:] if argv is None else argv)
 
     skipped: dict[str, str] = {}
     for m in [m for m in methods if m in task.labrl]:

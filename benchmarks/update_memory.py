@@ -1,8 +1,9 @@
 """Eq. (4) update time per trial against the replay memory's size and the number of trials.
 
-Shows that the sequential update is memory-bound: ``python benchmarks/update_memory.py``
-prints the per-trial time of one 256-sample minibatch (600 nodes, 2 actions)
-for 1 or 16 trials with 300 or 4,000 stored transitions each.
+``python -m benchmarks.update_memory`` prints the per-trial time of one
+256-sample minibatch (600 nodes, 2 actions) of ``sequential_update_many`` for
+1 or 16 trials with 300 or 4,000 stored transitions each: whether the update
+is bound by memory bandwidth rather than arithmetic (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -78,12 +78,6 @@ def in_range_u(backend: AwgOscBackend, rng, n=600) -> np.ndarray:
     return rng.uniform(-0.95, 0.95, n) / backend.samples_per_u
 
 
-@pytest.fixture
-def emu():
-    with running_emulator(EmulatorConfig(seed=0)) as handle:
-        yield handle
-
-
 def test_safety_refuses_amplitude_before_anything_is_sent(emu):
     for vpp, limit in ((0.45, 0.4), (0.6, 0.5), (0.2, 0.5)):
         backend = make_backend(emu, safety_vpp=limit, amplitude_vpp=vpp)
@@ -353,7 +347,7 @@ def test_labrl_calibrate_command_writes_the_file(tmp_path):
 
 
 def test_bench_figures_against_the_in_process_emulator(monkeypatch):
-    from drivers.bench import figures
+    from benchmarks.awg_osc import figures
 
     monkeypatch.delenv("LABRL_AWG_RESOURCE", raising=False)
     monkeypatch.delenv("LABRL_SCOPE_RESOURCE", raising=False)

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+from importlib.metadata import entry_points
 
-from labrl.bench import core_figures, figure, time_per_call
+import pytest
+
+from labrl.bench import BENCH_GROUP, collect, core_figures, figure, time_per_call
 from tests.conftest import run_labrl
 
 
@@ -22,6 +25,28 @@ def test_core_figures_only_without_backend_filter():
     assert f["unit"] == "us" and f["median"] > 0
 
 
+def test_each_backend_declares_its_benchmark_module():
+    declared = {ep.name: ep.value for ep in entry_points(group=BENCH_GROUP)}
+    assert declared == {
+        "sim": "benchmarks.sim:figures",
+        "dde": "benchmarks.dde:figures",
+        "awg-osc": "benchmarks.awg_osc:figures",
+        "emulator": "benchmarks.emulator:figures",
+    }
+    for ep in entry_points(group=BENCH_GROUP):  # another backend's figures: none measured
+        assert ep.load()("no-such-backend", True) == {}, ep.name
+    assert collect("no-such-backend", quick=True) == {}
+
+
+def test_emulator_step_figure():
+    from benchmarks.emulator import figures
+
+    fig = figures("emulator", quick=True)["emulator.step_ms"]
+    assert fig["unit"] == "ms" and 0 < fig["min"] <= fig["median"] <= fig["max"]
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
 def test_cli_bench_json_sim():
     res = run_labrl("bench", "--backend", "sim", "--quick", "--json")
     assert res.returncode == 0, res.stderr

@@ -12,7 +12,7 @@ import pyvisa
 from scipy.optimize import curve_fit
 
 from sim_backend.emulator import EmulatorConfig, running_emulator
-from sim_backend.emulator.benchmark import (
+from sim_backend.emulator.raw_client import (
     RawClient,
     configure,
     configure_commands,

@@ -10,11 +10,12 @@ import subprocess
 import sys
 import time
 
+import pytest
 import typer
 from typer.testing import CliRunner
 
-from sim_backend.emulator.benchmark import RawClient
 from sim_backend.emulator.cli import recipe_snippet, register
+from sim_backend.emulator.raw_client import RawClient
 
 # a stand-alone app with the command registered, as labrl/cli.py does through the entry point
 APP = (
@@ -46,6 +47,7 @@ def _read_until(proc, pattern, timeout_s):
     raise AssertionError(f"no {pattern!r} in output within {timeout_s} s: {text!r}")
 
 
+@pytest.mark.e2e
 def test_emulate_prints_resources_serves_and_stops_on_sigint():
     proc = subprocess.Popen(
         [sys.executable, "-c", APP, "emulate", "--host", "127.0.0.1"],

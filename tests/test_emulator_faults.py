@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_backend.emulator import EmulatorConfig, FaultConfig, running_emulator
-from sim_backend.emulator.benchmark import RawClient, configure, step
+from sim_backend.emulator.raw_client import RawClient, configure, step
 
 
 def test_faults_are_off_by_default():

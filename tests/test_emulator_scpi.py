@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from sim_backend.emulator import EmulatorConfig, running_emulator
-from sim_backend.emulator.benchmark import RawClient, float_block
+from sim_backend.emulator import EmulatorConfig
+from sim_backend.emulator.raw_client import RawClient, float_block
 from sim_backend.emulator.scpi import (
     CommandTree,
     ScpiError,
@@ -106,9 +106,9 @@ def test_nr3_format():
 
 
 @pytest.fixture
-def emu():
-    with running_emulator(EmulatorConfig(seed=1, block_timeout_s=0.2)) as e:
-        yield e
+def emulator_config():
+    """conftest's ``emu`` with a short block timeout, so that truncated blocks fail fast."""
+    return EmulatorConfig(seed=1, block_timeout_s=0.2)
 
 
 def test_long_short_and_mixed_case_forms_agree(emu, rm):

@@ -1,34 +1,20 @@
-"""benchmarks/peers.py without torch: the solved criterion, medians, ratios, tables, figure.
+"""benchmarks.peers without torch: the solved criterion, medians, ratios, tables, figure.
 
 The peers themselves (torch, stable-baselines3) are exercised by
-``python benchmarks/peers.py --task CartPole-v0 --quick``, not here.
+``python -m benchmarks.peers --task CartPole-v0 --quick``, not here.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmarks import peers
 from labrl.runs import solved_at
-
-PEERS_PY = Path(__file__).resolve().parent.parent / "benchmarks" / "peers.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("labrl_bench_peers", PEERS_PY)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up by name
-    spec.loader.exec_module(mod)
-    return mod
-
-
-peers = _load()
 
 
 def curve(returns, steps_per_episode=None, wall_per_episode=0.5):
@@ -191,9 +177,7 @@ def test_linear_schedule_follows_the_zoos_n_timesteps():
 
 def test_importing_peers_needs_no_torch():
     code = (
-        "import importlib.util, sys;"
-        f"s = importlib.util.spec_from_file_location('p', {str(PEERS_PY)!r});"
-        "m = importlib.util.module_from_spec(s); sys.modules['p'] = m; s.loader.exec_module(m);"
+        "import sys; import benchmarks.peers;"
         "print('torch' in sys.modules, 'stable_baselines3' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from labrl.bench import Figure, lockstep_throughput, time_per_call, training_throughput
+from benchmarks.training import lockstep_throughput, training_throughput
+from labrl.bench import Figure, time_per_call
 
 CARTPOLE = ["env.id=CartPole-v0", "env.kwargs={sutton_barto_reward: true}", "backend.kind=sim"]
 MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "backend.kind=sim"]
 
 
 def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
-    """sim.respond_us, sim.decision_us, train.sim.<task>.steps_per_s."""
+    """sim.respond_us, sim.decision_us, train.sim.<task>.steps_per_s, lockstep16.sim.*."""
     if backend not in (None, "sim"):
         return {}
     from labrl.agent import LinearQAgent, initial_weights

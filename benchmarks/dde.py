@@ -7,13 +7,16 @@
 - ``dde.simulated_s_per_wall_s``: simulated time per wall-clock second for
   one reservoir (240 ns / ``dde.respond_us``); ``.B64``: reservoir-seconds per
   second with 64 in lockstep.
+- ``train.dde.CartPole-v0.steps_per_s`` and ``lockstep16.dde.MountainCar-v0.*``
+  (:mod:`benchmarks.training`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from labrl.bench import Figure, lockstep_throughput, time_per_call, training_throughput
+from benchmarks.training import lockstep_throughput, training_throughput
+from labrl.bench import Figure, time_per_call
 from labrl.recipe import validate_recipe
 from sim_backend.dde import DdeBackend
 

@@ -1,4 +1,4 @@
-"""``labrl bench`` figures of the awg-osc backend: one step against the instrument emulator.
+"""``labrl bench`` figures of the awg-osc backend: one step against the instruments.
 
 Figures (medians over steps after a warm-up, DESIGN.md "Benchmarks"):
 
@@ -11,41 +11,33 @@ Figures (medians over steps after a warm-up, DESIGN.md "Benchmarks"):
   ``*OPC?``), ``awg_osc.fetch_ms``, ``awg_osc.extract_ms``: the wall-time split.
 
 With ``LABRL_AWG_RESOURCE`` and ``LABRL_SCOPE_RESOURCE`` set, the step runs
-against those instruments instead (a real lab). Otherwise the emulator of
-``sim_backend.emulator`` is started in-process; it is imported only inside
-:func:`figures`, guarded, because ``drivers`` must not depend on
-``sim_backend`` at import time (DESIGN.md, dependency direction). No emulator
-installed and no lab given: no figures.
+against those instruments (a real lab); otherwise against the emulator of
+``sim_backend.emulator``, started in this process. Drivers and emulator are
+imported when the figures are measured, so that ``labrl bench --backend sim``
+loads neither.
 """
 
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
 import time
 from collections.abc import Iterator
-from typing import Any
 
 import numpy as np
 
 from labrl.bench import Figure, figure
 
-log = logging.getLogger(__name__)
-
 
 @contextlib.contextmanager
-def _instruments() -> Iterator[tuple[str, str] | None]:
+def _instruments() -> Iterator[tuple[str, str]]:
+    """The AWG's and the scope's VISA resources: the lab's if given, else an emulator's."""
     awg, scope = os.environ.get("LABRL_AWG_RESOURCE"), os.environ.get("LABRL_SCOPE_RESOURCE")
     if awg and scope:
         yield awg, scope
         return
-    try:
-        from sim_backend.emulator import running_emulator  # only here: see the module docstring
-    except ImportError as exc:
-        log.info("awg-osc bench: no emulator (%s) and no lab given; skipped", exc)
-        yield None
-        return
+    from sim_backend.emulator import running_emulator
+
     with running_emulator() as handle:
         yield handle.awg_resource, handle.scope_resource
 
@@ -93,8 +85,6 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     if backend not in (None, "awg-osc"):
         return {}
     with _instruments() as resources:
-        if resources is None:
-            return {}
         t = step_timings(*resources, steps=30 if quick else 300)
     return {
         "awg_osc.step_ms": figure(t["step"], "ms"),
@@ -106,11 +96,7 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     }
 
 
-def _main(argv: Any = None) -> None:  # pragma: no cover - a manual entry for profiling
+if __name__ == "__main__":  # pragma: no cover - python -m benchmarks.awg_osc, for profiling
     import json
 
     print(json.dumps(figures(None, quick=True), indent=2))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    _main()

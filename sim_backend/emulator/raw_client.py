@@ -1,10 +1,10 @@
-"""``labrl bench`` figure ``emulator.step_ms``: one step round trip against the emulator.
+"""A plain-socket SCPI client of the emulated instruments (no pyvisa).
 
-A plain-socket client (no pyvisa, so only the emulator and loopback TCP are
-timed) does what the ``awg-osc`` driver does per step: upload 6,000 float32
-samples (``WLISt:WAVeform:DATA``), arm the scope (``ACQuire:STATE ON``, poll
-``TRIGger:STATE?`` until READY: includes the 1 ms arming time), trigger the
-AWG, ``*OPC?``, download 12,000 one-byte samples (``CURVe?``).
+:class:`RawClient` speaks the emulator's transport directly: newline-terminated
+program messages and IEEE 488.2 definite-length blocks over TCP with Nagle
+off. :func:`configure` and :func:`step` send what the ``awg-osc`` driver
+sends, once per run and once per step, so that the emulator's tests and its
+benchmark exercise it without pyvisa in between.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from labrl.bench import Figure, figure
-
+#: AWG samples per step: one 240 ns input at 25 GS/s.
 N_AWG = 6000
+#: Scope samples per step: 240 ns at 50 GS/s.
 N_SCOPE = 12000
 
 
@@ -90,7 +90,7 @@ def configure_commands(
     ch1_scale_v: float = 0.03,
     ch1_offset_v: float = 0.14,
 ) -> tuple[list[str], list[str]]:
-    """The driver's configure-once sequence (HW_CONTRACT.md): AWG commands, scope commands.
+    """The awg-osc driver's configure-once sequence: AWG commands, scope commands.
 
     The AWG's marker data (marker 1 high for the first node) follows the AWG
     commands; each client sends it in its own block format.
@@ -169,35 +169,3 @@ def step(awg: RawClient, scope: RawClient, u: np.ndarray) -> bytes:
     if scope.query("*OPC?") != "1":
         raise RuntimeError("unexpected *OPC? answer")
     return scope.query_block("CURVe?")
-
-
-def measure_step_ms(steps: int = 50, warmup: int = 5, seed: int = 0) -> list[float]:
-    """Round-trip times of ``steps`` steps against a fresh emulator, ms."""
-    from . import running_emulator
-
-    rng = np.random.default_rng(seed)
-    with running_emulator() as emu:
-        awg, scope = RawClient(emu.awg_resource), RawClient(emu.scope_resource)
-        try:
-            configure(awg, scope)
-            times = []
-            for i in range(warmup + steps):
-                u = rng.uniform(-1, 1, N_AWG).astype(np.float32)
-                t0 = time.perf_counter()
-                data = step(awg, scope, u)
-                if i >= warmup:
-                    times.append((time.perf_counter() - t0) * 1e3)
-                if len(data) != N_SCOPE:
-                    raise RuntimeError(f"CURVe? returned {len(data)} bytes")
-        finally:
-            awg.close()
-            scope.close()
-    return times
-
-
-def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
-    """``emulator.step_ms``: median/min/max of one step over loopback (target < 5 ms)."""
-    if backend is not None and backend not in ("emulator", "awg-osc"):
-        return {}
-    times = measure_step_ms(steps=20 if quick else 100)
-    return {"emulator.step_ms": figure(times, "ms")}
