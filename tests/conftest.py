@@ -84,6 +84,16 @@ def emu(emulator_config):
         yield handle
 
 
+@pytest.fixture(scope="module")
+def module_emu():
+    """One emulator (default settings, seed 0) shared by the tests of a module, for
+    module-scoped fixtures that train once and several tests that read the result."""
+    from sim_backend.emulator import EmulatorConfig, running_emulator
+
+    with running_emulator(EmulatorConfig(seed=0)) as handle:
+        yield handle
+
+
 def emulator_addresses(emu) -> list[str]:
     """``--set`` options that point an ``awg-osc`` recipe at a running emulator."""
     return [

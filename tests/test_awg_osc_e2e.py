@@ -8,40 +8,33 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from sim_backend.emulator import EmulatorConfig, running_emulator
+from tests.conftest import LAB_CONFIGS, emulator_addresses, labrl_cmd, only_run_dir, run_labrl
 
-ROOT = Path(__file__).resolve().parents[1]
-RECIPE = ROOT / "lab_configs" / "cartpole_awg_osc.yaml"
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-
-def labrl(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    return subprocess.run(
-        [sys.executable, "-m", "labrl.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
+RECIPE = LAB_CONFIGS / "cartpole_awg_osc.yaml"
 
 
 def addresses(emu) -> list[str]:
+    """The emulator's addresses, with short timeouts: a dead instrument fails within seconds."""
     return [
-        "--set", f"backend.awg_osc.awg.resource={emu.awg_resource}",
-        "--set", f"backend.awg_osc.scope.resource={emu.scope_resource}",
+        *emulator_addresses(emu),
         "--set", "backend.awg_osc.awg.timeout_s=0.5",
         "--set", "backend.awg_osc.scope.timeout_s=0.5",
         "--set", "backend.awg_osc.retry_delay_s=0.05",
     ]  # fmt: skip
+
+
+def labrl(*args: str) -> subprocess.CompletedProcess:
+    return run_labrl(*args, timeout=120)
 
 
 def rows(run_dir: Path) -> list[dict[str, str]]:
@@ -49,27 +42,17 @@ def rows(run_dir: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def the_run_dir(parent: Path) -> Path:
-    dirs = [p for p in parent.iterdir() if p.is_dir()]
-    assert len(dirs) == 1, dirs
-    return dirs[0]
-
-
 @pytest.fixture(scope="module")
-def emu():
-    with running_emulator(EmulatorConfig(seed=0)) as handle:
-        yield handle
-
-
-@pytest.fixture(scope="module")
-def trained(emu, tmp_path_factory) -> Path:
+def trained(module_emu, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs")
-    r = labrl("run", str(RECIPE), *addresses(emu), "--episodes", "3", "--quiet", "--out", str(out))
+    r = labrl(
+        "run", str(RECIPE), *addresses(module_emu), "--episodes", "3", "--quiet", "--out", str(out)
+    )
     assert r.returncode == 0, r.stderr
-    return the_run_dir(out)
+    return only_run_dir(out)
 
 
-def test_run_three_episodes(emu, trained):
+def test_run_three_episodes(module_emu, trained):
     summary = json.loads((trained / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["episodes"] == 3
     assert summary["backend"] == "awg-osc"
@@ -83,25 +66,26 @@ def test_run_three_episodes(emu, trained):
     assert meta["backend"]["scope_idn"].startswith("TEKTRONIX,DPO72304SX")
     assert meta["backend"]["deterministic"] is False
     assert (trained / "checkpoints").is_dir() and (trained / "rewards.png").exists()
-    assert not emu.awg.channels[1].output and emu.awg.run_state == 0
+    assert not module_emu.awg.channels[1].output and module_emu.awg.run_state == 0
 
 
-def test_eval_frozen_weights(emu, trained, tmp_path):
+def test_eval_frozen_weights(module_emu, trained, tmp_path):
     r = labrl(
-        "eval", str(trained), "--episodes", "2", *addresses(emu), "--quiet", "--out", str(tmp_path)
-    )
+        "eval", str(trained), "--episodes", "2", *addresses(module_emu),
+        "--quiet", "--out", str(tmp_path),
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr
-    run_dir = the_run_dir(tmp_path)
+    run_dir = only_run_dir(tmp_path)
     meta = json.loads((run_dir / "meta.json").read_text())
     assert meta["frozen_weights"] is True and meta["checkpoint_episode"] == 3
     assert len(rows(run_dir)) == 2
-    assert not emu.awg.channels[1].output
+    assert not module_emu.awg.channels[1].output
 
 
 def test_dead_instrument_stops_cleanly_and_the_run_resumes(tmp_path):
     with running_emulator(EmulatorConfig(seed=3)) as emu:
         out = tmp_path / "runs"
-        cmd = [sys.executable, "-m", "labrl.cli", "run", str(RECIPE), *addresses(emu)]
+        cmd = labrl_cmd("run", str(RECIPE), *addresses(emu))
         cmd += ["--episodes", "60", "--quiet", "--out", str(out), "--set", "run.state_interval_s=0"]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
@@ -118,7 +102,7 @@ def test_dead_instrument_stops_cleanly_and_the_run_resumes(tmp_path):
                 proc.kill()
         assert proc.returncode == 1, err
         assert "instrument fault" in err and "retries" in err
-        run_dir = the_run_dir(out)
+        run_dir = only_run_dir(out)
         summary = json.loads((run_dir / "summary.json").read_text())
         assert summary["status"] == "failed"
         assert not emu.awg.channels[1].output and emu.awg.run_state == 0  # output off
@@ -139,7 +123,7 @@ def test_dead_instrument_stops_cleanly_and_the_run_resumes(tmp_path):
 def test_sigterm_mid_run_leaves_the_output_off(tmp_path):
     with running_emulator(EmulatorConfig(seed=5)) as emu:
         out = tmp_path / "runs"
-        cmd = [sys.executable, "-m", "labrl.cli", "run", str(RECIPE), *addresses(emu)]
+        cmd = labrl_cmd("run", str(RECIPE), *addresses(emu))
         cmd += ["--episodes", "60", "--quiet", "--out", str(out)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:

@@ -10,9 +10,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from tests.conftest import QUICK, labrl_cmd, only_run_dir, read_summary, run_labrl
+
+pytestmark = pytest.mark.e2e
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -50,6 +53,7 @@ def test_run_writes_a_complete_run_directory(out):
     assert yaml.safe_load((d / "recipe.yaml").read_text())["run"]["episodes"] == 4
 
 
+@pytest.mark.slow
 def test_same_seed_same_episodes_other_seed_differs(out):
     for seed in ("1", "1", "2"):
         res = run_labrl("run", "--episodes", "3", "--seed", seed, "--out", str(out), "--quiet")
@@ -58,6 +62,7 @@ def test_same_seed_same_episodes_other_seed_differs(out):
     assert a == b and a != c
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_the_uninterrupted_episodes(out):
     # noise on: the resumed run must continue the same noise sequence
     args = ["--episodes", "45", "--seed", "3", "--quiet", "--set", "run.state_interval_s=0"]
@@ -85,6 +90,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_episodes(out):
     assert read_summary(cut)["status"] == "completed"
 
 
+@pytest.mark.slow
 def test_resume_extends_a_finished_run(out):
     assert run_labrl("run", "--episodes", "3", "--out", str(out), "--quiet").returncode == 0
     d = only_run_dir(out)
@@ -96,6 +102,7 @@ def test_resume_extends_a_finished_run(out):
     assert bad.returncode == 2 and "only backend.* keys" in bad.stderr
 
 
+@pytest.mark.slow
 def test_sigterm_stops_cleanly_and_is_resumable(out):
     proc = subprocess.Popen(
         labrl_cmd("run", "--episodes", "400", "--out", str(out), "--quiet", *QUICK),
@@ -119,6 +126,7 @@ def test_sigterm_stops_cleanly_and_is_resumable(out):
     assert "can be resumed" in err
 
 
+@pytest.mark.slow
 def test_divergence_exits_1_with_records(out):
     res = run_labrl(
         "run", "--episodes", "50", "--out", str(out), "--quiet", "--set", "agent.alpha=5", *QUICK
@@ -129,6 +137,7 @@ def test_divergence_exits_1_with_records(out):
     assert read_summary(d)["status"] == "diverged"
 
 
+@pytest.mark.slow
 def test_bad_inputs_exit_2_and_create_nothing(out, tmp_path):
     cases = [
         ("run", "--set", "env.id=NoSuchTask-v9"),
@@ -154,6 +163,7 @@ def test_bad_inputs_exit_2_and_create_nothing(out, tmp_path):
     assert res.returncode == 2 and "not a labrl run directory" in res.stderr
 
 
+@pytest.mark.slow
 def test_eval_frozen_weights_and_missing_checkpoint(out):
     assert (
         run_labrl("run", "--episodes", "3", "--out", str(out / "train"), "--quiet").returncode == 0
@@ -175,6 +185,7 @@ def test_eval_frozen_weights_and_missing_checkpoint(out):
     assert not (out / "ev2").exists()
 
 
+@pytest.mark.slow
 def test_any_box_discrete_task_runs_by_id(out):
     res = run_labrl(
         "run",
@@ -195,6 +206,7 @@ def test_any_box_discrete_task_runs_by_id(out):
     assert float(t[0]["return"]) == float(t[0]["train_return"])  # summed reward, no shaping
 
 
+@pytest.mark.slow
 def test_plot_overlays_runs(out, tmp_path):
     for seed in ("0", "1"):
         assert (

@@ -38,12 +38,6 @@ def eventually(condition, timeout_s: float = 2.0) -> bool:
     return condition()
 
 
-@pytest.fixture
-def emu():
-    with running_emulator(EmulatorConfig(seed=0)) as handle:
-        yield handle
-
-
 def test_open_sets_terminations_nodelay_and_checks_identity(emu):
     with AWG70002A(emu.awg_resource, timeout_s=1.0) as awg:
         res = awg._res
