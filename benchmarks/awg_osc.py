@@ -1,6 +1,6 @@
 """``labrl bench`` figures of the awg-osc backend: one step against the instruments.
 
-Figures (medians over steps after a warm-up, DESIGN.md "Benchmarks"):
+Figures (medians over steps after a warm-up, docs/benchmarks.md):
 
 - ``awg_osc.step_ms``: one ``respond()`` call, wall time;
 - ``awg_osc.driver_ms``: of which the driver and node extraction themselves,

@@ -1,4 +1,4 @@
-"""``labrl bench`` figures of the ``dde`` backend (DESIGN.md, "Benchmarks").
+"""``labrl bench`` figures of the ``dde`` backend (docs/benchmarks.md).
 
 - ``dde.respond_us``: one ``respond`` call, one 240 ns input (600 nodes) at
   ``samples_per_node`` 8, i.e. 4,800 integration steps, Table 2's settings.

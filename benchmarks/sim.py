@@ -1,4 +1,4 @@
-"""``labrl bench`` figures of the ``sim`` backend (DESIGN.md, "Benchmarks")."""
+"""``labrl bench`` figures of the ``sim`` backend (docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -7,8 +7,9 @@ and those of every function declared in the entry-point group
 
     def figures(backend: str | None, quick: bool) -> dict[str, Figure]
 
-A figure is ``{"median": x, "min": x, "max": x, "unit": "..."}`` (DESIGN.md,
-"Benchmarks"). Functions return only the figures they can measure here.
+A figure is ``{"median": x, "min": x, "max": x, "unit": "..."}``; the names
+are listed in docs/benchmarks.md. Functions return only the figures they can
+measure here.
 """
 
 from __future__ import annotations
