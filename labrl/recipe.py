@@ -199,7 +199,7 @@ class Recipe(Section):
             cls = get_backend(kind)
             raw = getattr(self.backend, settings_key(kind), None) or {}
             self._backend_settings[kind] = cls.Settings.model_validate(
-                raw, context={"reservoir": self.reservoir}
+                raw, context={"reservoir": self.reservoir, "safety": self.safety}
             )
         return self._backend_settings[kind]
 
