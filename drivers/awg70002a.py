@@ -13,9 +13,12 @@ assigned to a playing channel stops the AWG, so :meth:`AWG70002A.delete_waveform
 refuses while it runs.
 
 Safety: the amplitude setter refuses values above ``max_vpp`` (the recipe's
-``safety.max_awg_vpp``) with :class:`labrl.errors.SafetyError` before any
-byte is sent; :meth:`AWG70002A.safe_shutdown` switches the outputs off and
-stops the AWG, and is what ``shutdown()`` and the context manager call.
+``safety.max_awg_vpp``) or outside the instrument's range
+(:data:`labrl.instrument_limits.AWG_LIMITS`) with
+:class:`labrl.errors.SafetyError` before any byte is sent.
+:meth:`AWG70002A.safe_shutdown` sends ``OUTPut<n>:STATe OFF`` before anything
+else, on whatever session can still carry it, then stops the AWG and reads
+the outputs back; it is what ``shutdown()`` and the context manager call.
 
 Example (not run here; needs an instrument or ``labrl emulate``)::
 
@@ -26,13 +29,16 @@ Example (not run here; needs an instrument or ``labrl emulate``)::
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import time
 from typing import Any
 
 import numpy as np
 
 from drivers.scpi import (
     Channel,
+    InstrumentTimeout,
     ScpiError,
     ScpiInstrument,
     control,
@@ -49,6 +55,8 @@ log = logging.getLogger(__name__)
 #: Instrument limits of the AWG70002A (AWG70000 specifications).
 AMPLITUDE_VPP = AWG_LIMITS[AWG_MODEL].amplitude_vpp
 SAMPLE_RATE_HZ = AWG_LIMITS[AWG_MODEL].sample_rate_hz
+#: Time :meth:`AWG70002A.safe_shutdown` allows for reading the outputs back as off, s.
+OFF_VERIFY_TIMEOUT_S = 5.0
 #: Marker bits in ``WLISt:WAVeform:MARKer:DATA`` bytes.
 MARKER1_BIT = 6
 MARKER2_BIT = 7
@@ -69,7 +77,7 @@ class AwgChannel(Channel):
         "SOURce{ch}:VOLTage:AMPLitude {value}",
         "Control the channel's peak-to-peak amplitude; values above the driver's max_vpp "
         "(the recipe's safety.max_awg_vpp) raise SafetyError before anything is sent "
-        "(float, Vpp, 0.25 to 0.5).",
+        f"(float, Vpp, {strict_range(*AMPLITUDE_VPP).describe()}).",
         validator=strict_range(*AMPLITUDE_VPP, unit="Vpp"),
     )
     run_mode = control(
@@ -105,6 +113,9 @@ class AwgChannel(Channel):
     def _before_set(self, name: str, value: Any) -> None:
         if name == "amplitude_vpp":
             self.parent.check_amplitude(value)
+        elif name == "output_enabled" and value is True:
+            # recorded before the write: a write cut off mid-way may still have switched it on
+            self.parent.enabled_channels.add(self.number)
 
 
 class AWG70002A(ScpiInstrument):
@@ -129,6 +140,8 @@ class AWG70002A(ScpiInstrument):
         self.max_vpp = float(max_vpp)
         self.ch1 = AwgChannel(self, 1)
         self.ch2 = AwgChannel(self, 2)
+        #: Channels this driver switched on and has not yet read back as off.
+        self.enabled_channels: set[int] = set()
 
     def channel(self, number: int) -> AwgChannel:
         """Channel 1 or 2."""
@@ -149,7 +162,7 @@ class AWG70002A(ScpiInstrument):
     sample_rate_hz = control(
         "CLOCk:SRATe?",
         "CLOCk:SRATe {value}",
-        "Control the DAC sample rate (float, Sa/s, 1490 to 2.5e+10).",
+        f"Control the DAC sample rate (float, Sa/s, {strict_range(*SAMPLE_RATE_HZ).describe()}).",
         validator=strict_range(*SAMPLE_RATE_HZ, unit="Sa/s"),
     )
 
@@ -266,37 +279,72 @@ class AWG70002A(ScpiInstrument):
         if errors:
             raise ScpiError(self.name, errors, context)
 
-    def safe_shutdown(self) -> None:
-        """Outputs off, then stop, then read back that both outputs are off.
+    def safe_shutdown(self, verify_timeout_s: float = OFF_VERIFY_TIMEOUT_S) -> None:
+        """Outputs off first, then stop, then read back that the outputs are off.
 
-        Each step is tried even if an earlier one fails; the first failure is
-        raised after trying all. The read-back is a query, so when this
-        returns the instrument has executed the commands (writes alone are
-        not acknowledged).
+        ``OUTPut1:STATe OFF`` and ``OUTPut2:STATe OFF`` are the first
+        messages sent, with no query before them, on a session that can
+        carry them: the open one (device-cleared first if it owes replies,
+        see :mod:`drivers.scpi`), or a fresh one when there is none or it is
+        broken. Then ``AWGControl:STOP``, then ``OUTPut<n>:STATe?`` for
+        both channels within ``verify_timeout_s`` (one ``time.monotonic()``
+        deadline for the whole read-back). If that fails on the open
+        session, the same is done once more on a fresh session, within what
+        is left of the deadline.
+
+        Raises:
+            OutputNotVerified: the outputs could not be read back as off.
         """
-        first: Exception | None = None
-
-        def confirm() -> None:
-            if self.ch1.output_enabled or self.ch2.output_enabled:
-                raise InstrumentError(f"{self.name}: an output is still on after OUTPut OFF")
-
-        for what, fn in (
-            ("output 1 off", lambda: setattr(self.ch1, "output_enabled", False)),
-            ("output 2 off", lambda: setattr(self.ch2, "output_enabled", False)),
-            ("stop", self.stop),
-            ("read-back", confirm),
-        ):
+        deadline = time.monotonic() + verify_timeout_s
+        failures: list[str] = []
+        for fresh in (False, True):
             try:
-                fn()
+                self._session_for_shutdown(fresh)
+                for ch in (self.ch1, self.ch2):
+                    ch.output_enabled = False
+                self.stop()
+                self._confirm_off(deadline)
             except Exception as exc:
-                log.error("%s: safe shutdown, %s failed: %s", self.name, what, exc)
-                first = first or exc
-        if first is not None:
-            raise first
+                failures.append(str(exc))
+                if not fresh:
+                    log.warning("%s: safe shutdown: %s; again on a fresh session", self.name, exc)
+                continue
+            self.enabled_channels.clear()
+            return
+        raise OutputNotVerified(
+            f"AWG output could not be verified off: {failures[0]} ({self.resource}); "
+            "switch it off at the instrument"
+        )
+
+    def _session_for_shutdown(self, fresh: bool) -> None:
+        if fresh or not self.is_open or self.is_broken:
+            if self.is_open and self.is_broken:
+                with contextlib.suppress(Exception):  # best effort: reset the input parser
+                    self.device_clear()
+            self.reopen_session()
+        elif self.owed_replies:
+            self.device_clear()
+
+    def _confirm_off(self, deadline: float) -> None:
+        for ch in (self.ch1, self.ch2):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise InstrumentTimeout(
+                    f"{self.name}: no read-back of output {ch.number} before the deadline"
+                )
+            reply = self.ask_within(f"OUTPut{ch.number}:STATe?", remaining)
+            if reply.strip().upper() not in ("0", "OFF"):
+                raise InstrumentError(
+                    f"{self.name}: OUTPut{ch.number}:STATe? answers {reply!r} after OFF"
+                )
 
     def shutdown(self) -> None:
         """Same as :meth:`safe_shutdown`."""
         self.safe_shutdown()
+
+
+class OutputNotVerified(InstrumentError):
+    """The AWG's outputs could not be read back as off at shutdown."""
 
 
 def marker_bytes(marker1: np.ndarray, marker2: np.ndarray | None = None) -> np.ndarray:

@@ -5,7 +5,7 @@ node, Eq. (2), played by the AWG through the amplifier into the MZM, detected,
 captured by the scope and reduced to N node states.
 
 Input scaling (u in the model's units, where the MZM phase is (pi/4) u;
-DESIGN.md). An AWG sample s in [-1, 1] puts s * Vpp / 2 on the AWG's output
+see :mod:`labrl.backend`). An AWG sample s in [-1, 1] puts s * Vpp / 2 on the AWG's output
 (Vpp: the channel amplitude), G s Vpp / 2 after an amplifier of voltage gain
 G = 10^(gain_dB / 20), and the MZM phase pi V / (2 V_pi) =
 pi G Vpp s / (4 V_pi). Asking for the phase (pi/4) u gives::
@@ -37,15 +37,25 @@ whole record (zero data, so only the preamble correlates).
 Node states. Each node spans 20 scope samples (50 GS/s); the first and last
 ``guard_fraction`` of them are skipped (detector edges, jitter) and the rest
 averaged, then normalised to the fraction of the MZM's peak transmission,
-``(volts - dark) / peak`` (cos^2 in [0, 1] plus noise; DESIGN.md), with
+``(volts - dark) / peak`` (cos^2 in [0, 1] plus noise, the scale of
+:mod:`labrl.backend`), with
 ``peak``/``dark`` from the calibration or the nominal ``peak_volts``/``dark_volts``.
+
+Limits. ``amplitude_vpp`` and ``awg.sample_rate_hz`` are validated against
+:data:`labrl.instrument_limits.AWG_LIMITS` and ``amplitude_vpp`` against the
+recipe's ``safety.max_awg_vpp`` (passed in the validation context), so
+``labrl validate`` refuses what the instrument would; ``open()`` checks the
+amplitude again before anything is sent.
 
 Faults. A timeout or a lost connection during a step is retried up to
 ``retries`` times (close, reconnect, reconfigure, repeat the step); then
 :class:`labrl.errors.InstrumentError`. An error either instrument reports
-raises at once with its message text. ``close()`` switches the AWG output
-off and stops it on every path (reconnecting once if the session broke),
-and is safe to call twice.
+raises at once with its message text. ``close()`` runs the AWG's safe
+shutdown (:meth:`drivers.awg70002a.AWG70002A.safe_shutdown`: output OFF is
+the first message, on a fresh session if need be, then stop and a read-back
+within ``awg.off_verify_timeout_s``) and raises
+:class:`~drivers.awg70002a.OutputNotVerified` when the read-back fails; it
+is safe to call twice.
 """
 
 from __future__ import annotations
@@ -56,9 +66,17 @@ import time
 from typing import Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
-from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A
+from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A, OFF_VERIFY_TIMEOUT_S, SAMPLE_RATE_HZ
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.dpo72304sx import DPO72304SX
 from drivers.scpi import ConnectionLost, InstrumentTimeout
@@ -91,9 +109,20 @@ class AwgSettings(_Section):
     visa_library: str = Field("@py", description='PyVISA library: "@py" (pyvisa-py) or "@ivi"')
     timeout_s: float = Field(2.0, gt=0, le=600, description="VISA I/O timeout, s")
     channel: int = Field(1, ge=1, le=2, description="analog channel driving the amplifier")
-    sample_rate_hz: float = Field(25e9, gt=0, le=25e9, description="DAC rate, Sa/s")
+    sample_rate_hz: float = Field(
+        SAMPLE_RATE_HZ[1],
+        ge=SAMPLE_RATE_HZ[0],
+        le=SAMPLE_RATE_HZ[1],
+        description=f"DAC rate, Sa/s (instrument: {SAMPLE_RATE_HZ[0]:g}-{SAMPLE_RATE_HZ[1]:g})",
+    )
     waveform: str = Field("labrl_u", min_length=1, max_length=64, description="waveform-list name")
     run_timeout_s: float = Field(5.0, gt=0, le=600, description="wait for RUN to take effect, s")
+    off_verify_timeout_s: float = Field(
+        OFF_VERIFY_TIMEOUT_S,
+        gt=0,
+        le=600,
+        description="at shutdown, wait this long for OUTPut<n>:STATe? to read back off, s",
+    )
 
 
 class ScopeSettings(_Section):
@@ -131,13 +160,20 @@ class ScopeSettings(_Section):
     )
 
 
-class Settings(_Section):
-    """Recipe section ``backend.awg_osc``."""
+class AwgOscSettings(_Section):
+    """Recipe section ``backend.awg_osc``.
+
+    Validated with ``context={"reservoir": ..., "safety": ...}`` (the recipe's
+    sections): the sample rates must give whole samples per node interval and
+    the amplitude must not exceed ``safety.max_awg_vpp``.
+    """
 
     awg: AwgSettings = Field(default_factory=AwgSettings)
     scope: ScopeSettings = Field(default_factory=ScopeSettings)
     amplitude_vpp: float = Field(
-        0.30, gt=0, description="AWG amplitude, Vpp (0.25-0.5 and <= safety.max_awg_vpp)"
+        0.30,
+        description=f"AWG amplitude, Vpp ({AMPLITUDE_VPP[0]}-{AMPLITUDE_VPP[1]} and "
+        "<= safety.max_awg_vpp)",
     )
     v_pi_v: float = Field(4.0, gt=0, le=100, description="nominal MZM half-wave voltage, V")
     amplifier_gain_db: float = Field(30.0, ge=-20, le=60, description="nominal amplifier gain, dB")
@@ -163,8 +199,23 @@ class Settings(_Section):
     retries: int = Field(3, ge=0, le=100, description="retries of a step after a timeout/lost link")
     retry_delay_s: float = Field(0.5, ge=0, le=600, description="pause before a retry, s")
 
+    @field_validator("amplitude_vpp")
+    @classmethod
+    def _amplitude_within_limits(cls, vpp: float, info: ValidationInfo) -> float:
+        low, high = AMPLITUDE_VPP
+        if not (math.isfinite(vpp) and low <= vpp <= high):
+            raise PydanticCustomError(
+                "awg_amplitude", f"refused: the AWG70002A's amplitude is {low:g} to {high:g} Vpp"
+            )
+        safety = (info.context or {}).get("safety")
+        if safety is not None and vpp > safety.max_awg_vpp:
+            raise PydanticCustomError(
+                "awg_amplitude", f"refused: above safety.max_awg_vpp {safety.max_awg_vpp:g} Vpp"
+            )
+        return vpp
+
     @model_validator(mode="after")
-    def _integral_samples(self, info: ValidationInfo) -> Settings:
+    def _integral_samples(self, info: ValidationInfo) -> AwgOscSettings:
         reservoir = (info.context or {}).get("reservoir")
         if reservoir is None:
             return self
@@ -209,12 +260,12 @@ class AwgOscBackend(ReservoirBackend):
     """
 
     name: ClassVar[str] = "awg-osc"
-    Settings: ClassVar[type[BaseModel]] = Settings
+    Settings: ClassVar[type[BaseModel]] = AwgOscSettings
     deterministic: ClassVar[bool] = False
 
-    def __init__(self, recipe: Any, settings: Settings, rng: np.random.Generator):
+    def __init__(self, recipe: Any, settings: AwgOscSettings, rng: np.random.Generator):
         super().__init__(recipe, settings, rng)
-        s: Settings = settings
+        s: AwgOscSettings = settings
         self.max_vpp = float(recipe.safety.max_awg_vpp)
         theta_s = recipe.reservoir.node_interval_ns * 1e-9
         self.awg_spn = int(round(theta_s * s.awg.sample_rate_hz))
@@ -292,6 +343,10 @@ class AwgOscBackend(ReservoirBackend):
             )
 
     # -- lifecycle -------------------------------------------------------------
+    def resources(self) -> list[str]:
+        """The VISA resource strings of the AWG and the scope (one lock each while in use)."""
+        return [self.settings.awg.resource, self.settings.scope.resource]
+
     def open(self) -> None:
         """Check safety, connect both instruments, configure them, find the delay. Idempotent."""
         if self._opened:
@@ -435,31 +490,26 @@ class AwgOscBackend(ReservoirBackend):
             )
 
     def close(self) -> None:
-        """AWG output off and stopped (reconnecting once if needed), then disconnect. Idempotent."""
+        """AWG output off first, then stop and read back (the AWG's safe shutdown); disconnect.
+
+        Idempotent. The safe shutdown runs when the AWG has a session or this
+        backend switched an output on. Raises
+        :class:`~drivers.awg70002a.OutputNotVerified` (an ``InstrumentError``)
+        when the output cannot be read back as off; both sessions are
+        released either way.
+        """
         if self._closed:
             return
         self._closed = True
         self._opened = False
         awg, scope = self.awg, self.scope
         try:
-            if awg is not None:
-                self._safe_shutdown_awg(awg)
+            if awg is not None and (awg.is_open or awg.enabled_channels):
+                awg.safe_shutdown(self.settings.awg.off_verify_timeout_s)
         finally:
             for inst in (awg, scope):
                 if inst is not None:
                     inst.close()
-
-    def _safe_shutdown_awg(self, awg: AWG70002A) -> None:
-        for attempt in (0, 1):
-            try:
-                if not awg.is_open:
-                    awg.open()
-                awg.safe_shutdown()
-                return
-            except Exception as exc:
-                awg.close()  # a broken session: a fresh one for the second try
-                if attempt:
-                    log.error("awg-osc: could not switch the AWG output off: %s", exc)
 
     def reset(self) -> None:
         """Start of an episode: nothing to do (no feedback loop in the experiment)."""
@@ -528,6 +578,7 @@ class AwgOscBackend(ReservoirBackend):
         t_start = time.perf_counter()
         data, clipped = self.encode(u)
         times: dict[str, float] = {}
+        reconnect_failure: Exception | None = None
         for attempt in range(self.settings.retries + 1):
             try:
                 record = self.play_and_capture(data, times)
@@ -535,11 +586,13 @@ class AwgOscBackend(ReservoirBackend):
             except (ConnectionLost, InstrumentTimeout) as exc:
                 self._stats["retries"] += 1
                 if attempt == self.settings.retries:
+                    # after a failed reconnect the play only finds closed sessions: name why
+                    cause = f"reconnect failed: {reconnect_failure}" if reconnect_failure else exc
                     raise InstrumentError(
-                        f"awg-osc: step failed after {self.settings.retries} retries: {exc}"
+                        f"awg-osc: step failed after {self.settings.retries} retries: {cause}"
                     ) from exc
                 log.warning("awg-osc: %s; reconnecting (retry %d)", exc, attempt + 1)
-                self._reconnect()
+                reconnect_failure = self._reconnect()
         t_ex = time.perf_counter()
         nodes = self.nodes_from_record(record)
         t_end = time.perf_counter()
@@ -553,7 +606,8 @@ class AwgOscBackend(ReservoirBackend):
         st["clipped_samples"] += clipped
         return nodes
 
-    def _reconnect(self) -> None:
+    def _reconnect(self) -> Exception | None:
+        """Fresh sessions, reconfigured; the timeout or lost link that stopped it, if any."""
         time.sleep(self.settings.retry_delay_s)
         for inst in (self.awg, self.scope):
             if inst is not None:
@@ -566,6 +620,8 @@ class AwgOscBackend(ReservoirBackend):
             for inst in (self.awg, self.scope):
                 if inst is not None:
                     inst.close()
+            return exc
+        return None
 
     # -- delay measurement (also used by `labrl calibrate`) ---------------------------
     def measure_delay(self, repeats: int = 3) -> int:

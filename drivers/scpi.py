@@ -22,6 +22,16 @@ raw sockets (``TCPIP0::host::port::SOCKET``) with any VISA library:
   instrument's own message text; a broken transport raises
   :class:`ConnectionLost`. Both are :class:`labrl.errors.InstrumentError`.
 
+A query abandoned mid-read (its reply timed out, or Ctrl-C/SIGTERM arrived
+while waiting) leaves a reply owed: the instrument still sends it, and the
+next read would take it for its own answer. On a VXI-11 or HiSLIP session
+the next I/O first sends a device clear (``viClear``: the instrument drops
+its input and output queues); a raw socket has no device clear, so the next
+query reads and drops the owed replies before its own. A session whose
+transport failed, or whose write or block read was cut off mid-message, is
+*broken* (``is_broken``): only a fresh session (:meth:`reopen_session`) can
+talk to the instrument again.
+
 ``shutdown()`` puts the hardware in a safe state (subclasses override it);
 ``close()`` only releases the VISA session and is safe to call twice. The
 context manager calls both.
@@ -400,6 +410,10 @@ class ScpiInstrument:
         self.idn: str = ""
         self.nodelay: bool = False
         self._res: Any = None
+        self._identified = False
+        #: Replies of abandoned queries the instrument may still send on this session.
+        self._owed_replies = 0
+        self._broken = False
         self._debug = log.isEnabledFor(logging.DEBUG)
 
     # -- lifecycle -------------------------------------------------------
@@ -408,14 +422,46 @@ class ScpiInstrument:
         """True while a VISA session is open."""
         return self._res is not None
 
+    @property
+    def is_broken(self) -> bool:
+        """True when the session's transport failed or a message was cut off mid-way."""
+        return self._broken
+
+    @property
+    def owed_replies(self) -> int:
+        """Replies of abandoned queries the instrument may still send on this session."""
+        return self._owed_replies
+
     def open(self) -> None:
         """Open the session, set terminations and TCP_NODELAY, check ``*IDN?``, send ``*CLS``.
 
         Idempotent. Raises :class:`WrongInstrument` when ``*IDN?`` names
         another model, :class:`ConnectionLost` when nothing answers.
         """
-        if self._res is not None:
+        if self._res is not None and self._identified:
             return
+        if self._res is None:
+            self._open_session()
+        try:
+            self.idn = self.ask("*IDN?")
+            self._check_identity(self.idn)
+            self.write("*CLS")
+        except BaseException:
+            self.close()
+            raise
+        self._identified = True
+        log.info("%s: opened %s (%s)", self.name, self.resource, self.idn)
+
+    def reopen_session(self) -> None:
+        """Close the session and open a fresh one without sending anything.
+
+        For a safe shutdown, whose first message must be the one that makes
+        the instrument safe: no ``*IDN?`` or ``*CLS`` goes before it.
+        """
+        self.close()
+        self._open_session()
+
+    def _open_session(self) -> None:
         rm = resource_manager(self.visa_library)
         try:
             res = rm.open_resource(
@@ -428,19 +474,37 @@ class ScpiInstrument:
         except Exception as exc:  # pyvisa-py raises a bare Exception on refused sockets
             raise ConnectionLost(f"{self.name}: cannot open {self.resource}: {exc}") from exc
         self._res = res
+        self._identified = False
+        self._owed_replies = 0
+        self._broken = False
         try:
             res.write_termination = "\n"
             res.read_termination = "\n"
             if is_socket_resource(self.resource):
                 self.nodelay = set_tcp_nodelay(res)
-            self._debug = log.isEnabledFor(logging.DEBUG)
-            self.idn = self.ask("*IDN?")
-            self._check_identity(self.idn)
-            self.write("*CLS")
         except BaseException:
             self.close()
             raise
-        log.info("%s: opened %s (%s)", self.name, self.resource, self.idn)
+        self._debug = log.isEnabledFor(logging.DEBUG)
+
+    def device_clear(self) -> None:
+        """Send a device clear (``viClear``) on a VXI-11 or HiSLIP session; no owed replies after.
+
+        A raw socket has no device clear: there this does nothing, and owed
+        replies are read and dropped by the next query.
+        """
+        res = self._session("device clear")
+        if is_socket_resource(self.resource):
+            return
+        try:
+            res.clear()
+        except _TRANSPORT_ERRORS as exc:
+            self._broken = True
+            raise self._transport_error(exc, "device clear") from exc
+        except BaseException:
+            self._broken = True
+            raise
+        self._owed_replies = 0
 
     def _check_identity(self, idn: str) -> None:
         fields = [f.strip() for f in idn.split(",")]
@@ -456,6 +520,7 @@ class ScpiInstrument:
     def close(self) -> None:
         """Release the VISA session (no instrument state is changed). Safe to call twice."""
         res, self._res = self._res, None
+        self._identified = False
         if res is None:
             return
         try:
@@ -498,25 +563,54 @@ class ScpiInstrument:
             )
         return ConnectionLost(f"{self.name}: connection lost during {what}: {exc}")
 
-    def write(self, command: str) -> None:
-        """Send one program message (``\\n`` appended)."""
-        res = self._session(command)
-        if self._debug:
-            log.debug("%s << %s", self.name, command)
+    def _settle(self, what: str) -> Any:
+        """The session, device-cleared first when it owes replies and can be cleared."""
+        res = self._session(what)
+        if self._owed_replies and not is_socket_resource(self.resource):
+            self.device_clear()
+        return res
+
+    def _send(self, res: Any, command: str, what: str) -> None:
         try:
             res.write(command)
         except _TRANSPORT_ERRORS as exc:
-            raise self._transport_error(exc, repr(command)) from exc
+            self._broken = True  # how much of the message left is unknown
+            raise self._transport_error(exc, what) from exc
+        except BaseException:
+            self._broken = True
+            raise
+
+    def _read_line(self, res: Any, what: str) -> str:
+        """The reply to the last query, after dropping the replies owed on a raw socket."""
+        try:
+            while self._owed_replies:
+                late = res.read()
+                self._owed_replies -= 1
+                log.debug("%s: dropped a late reply %r", self.name, late)
+            return res.read()
+        except BaseException as exc:
+            self._owed_replies += 1  # this query's reply may still come
+            if isinstance(exc, _TRANSPORT_ERRORS):
+                err = self._transport_error(exc, what)
+                if isinstance(err, ConnectionLost):
+                    self._broken = True
+                raise err from exc
+            raise
+
+    def write(self, command: str) -> None:
+        """Send one program message (``\\n`` appended)."""
+        res = self._settle(command)
+        if self._debug:
+            log.debug("%s << %s", self.name, command)
+        self._send(res, command, repr(command))
 
     def ask(self, command: str) -> str:
         """Send a query and return the reply without its termination."""
-        res = self._session(command)
+        res = self._settle(command)
         if self._debug:
             log.debug("%s << %s", self.name, command)
-        try:
-            reply = res.query(command)
-        except _TRANSPORT_ERRORS as exc:
-            raise self._transport_error(exc, repr(command)) from exc
+        self._send(res, command, repr(command))
+        reply = self._read_line(res, repr(command))
         if self._debug:
             log.debug("%s >> %s", self.name, reply)
         return reply.strip()
@@ -526,25 +620,37 @@ class ScpiInstrument:
 
         Uses ``write_binary_values`` (little endian, numpy's fast path).
         """
-        res = self._session(command)
+        res = self._settle(command)
         if self._debug:
             log.debug("%s << %s#<%d %s>", self.name, command, len(values), values.dtype)
         try:
             res.write_binary_values(command, values, datatype=datatype, is_big_endian=False)
         except _TRANSPORT_ERRORS as exc:
+            self._broken = True
             raise self._transport_error(exc, repr(command + "#<block>")) from exc
+        except BaseException:
+            self._broken = True  # a block cut off mid-way: the instrument waits for the rest
+            raise
 
     def ask_binary(self, command: str, datatype: str, is_big_endian: bool) -> np.ndarray:
         """Query a definite-length block and return it as a numpy array."""
-        res = self._session(command)
+        res = self._settle(command)
         if self._debug:
             log.debug("%s << %s", self.name, command)
+        self._send(res, command, repr(command))
         try:
-            data = res.query_binary_values(
-                command, datatype=datatype, is_big_endian=is_big_endian, container=np.array
+            while self._owed_replies:
+                res.read()
+                self._owed_replies -= 1
+            data = res.read_binary_values(
+                datatype=datatype, is_big_endian=is_big_endian, container=np.array
             )
         except _TRANSPORT_ERRORS as exc:
+            self._broken = True  # the rest of the block may still come: no telling where it ends
             raise self._transport_error(exc, repr(command)) from exc
+        except BaseException:
+            self._broken = True
+            raise
         if self._debug:
             log.debug("%s >> #<%d %s>", self.name, len(data), data.dtype)
         return data
