@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from drivers.awg_osc import AwgOscBackend
-from labrl.errors import InstrumentError, SafetyError
+from labrl.errors import InstrumentError, RecipeError, SafetyError
 from labrl.recipe import validate_recipe
 from sim_backend.emulator import EmulatorConfig, FaultConfig, running_emulator
 from sim_backend.optics import OpticalChain
@@ -86,7 +86,11 @@ def emu():
 
 def test_safety_refuses_amplitude_before_anything_is_sent(emu):
     for vpp, limit in ((0.45, 0.4), (0.6, 0.5), (0.2, 0.5)):
-        backend = make_backend(emu, safety_vpp=limit, amplitude_vpp=vpp)
+        with pytest.raises(RecipeError, match=r"backend\.awg_osc\.amplitude_vpp: refused"):
+            make_backend(emu, safety_vpp=limit, amplitude_vpp=vpp)
+        # settings that skipped validation: open() refuses them again
+        backend = make_backend(emu, safety_vpp=limit)
+        backend.settings = backend.settings.model_copy(update={"amplitude_vpp": vpp})
         with pytest.raises(SafetyError, match="nothing was sent"):
             backend.open()
         backend.close()
@@ -266,15 +270,15 @@ def test_dead_scope_stops_with_instrument_error_and_output_off(emu):
     assert emu.awg.command_log[-5:] == SHUTDOWN
 
 
-def test_dead_awg_stops_with_instrument_error_close_still_safe(emu, caplog):
+def test_dead_awg_stops_with_instrument_error_close_still_safe(emu):
     backend = make_backend(emu, retries=1)
     backend.open()
     emu.awg.kill()
     with pytest.raises(InstrumentError):
         backend.respond(np.zeros(600))
-    with caplog.at_level(logging.ERROR, logger="drivers.awg_osc"):
-        backend.close()  # cannot reach the AWG: logs it, does not raise
-    assert "could not switch the AWG output off" in caplog.text
+    with pytest.raises(InstrumentError, match="could not be verified off.*at the instrument"):
+        backend.close()  # cannot reach the AWG: says so
+    backend.close()  # twice: harmless
     emu.awg.revive()
     assert not emu.awg.channels[1].output  # power-cycled: output off
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.awg_osc import Settings
+from drivers.awg_osc import AwgOscSettings
 from drivers.calibrate import fit_transfer
 from drivers.calibration import Calibration, bias_drift_rad
 from drivers.waveform import (
@@ -147,9 +147,9 @@ def test_calibration_round_trip(tmp_path):
 def test_settings_require_whole_samples_per_node():
     res = ReservoirSection(node_interval_ns=0.41)
     with pytest.raises(ValueError, match="whole number"):
-        Settings.model_validate({}, context={"reservoir": res})
-    Settings.model_validate({}, context={"reservoir": ReservoirSection()})
+        AwgOscSettings.model_validate({}, context={"reservoir": res})
+    AwgOscSettings.model_validate({}, context={"reservoir": ReservoirSection()})
     with pytest.raises(ValueError, match="must differ"):
-        Settings.model_validate(
+        AwgOscSettings.model_validate(
             {"scope": {"signal_channel": 2}}, context={"reservoir": ReservoirSection()}
         )
