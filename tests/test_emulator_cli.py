@@ -95,3 +95,37 @@ def test_emulate_is_declared_as_a_labrl_command():
 
     (ep,) = [e for e in entry_points(group="labrl.commands") if e.name == "emulate"]
     assert ep.load() is register
+
+
+# -- addresses that cannot be served: one line, exit 2, no traceback -------------------------
+def _emulate_fails(*args: str) -> subprocess.CompletedProcess:
+    from tests.conftest import run_labrl
+
+    return run_labrl("emulate", *args, timeout=60)
+
+
+def test_emulate_on_an_address_not_on_this_machine_exits_2_with_one_line():
+    # 8.8.8.8 is no address of this machine: bind() fails locally, nothing is sent anywhere
+    r = _emulate_fails("--host", "8.8.8.8")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        "labrl: error: --host 8.8.8.8: not an address of this machine"
+    ]
+    r = _emulate_fails("--host", "lab-pc.example")  # a name would need a lookup: refused
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "--host 'lab-pc.example': expected an IP address" in r.stderr
+
+
+def test_emulate_on_a_port_in_use_exits_2_with_one_line():
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        for option in ("--awg-port", "--scope-port"):
+            r = _emulate_fails(option, str(port))
+            assert r.returncode == 2, r.stderr
+            assert r.stderr.strip().splitlines() == [
+                f"labrl: error: {option} {port}: the port is in use on 127.0.0.1"
+            ]

@@ -125,3 +125,65 @@ def test_listens_on_loopback_only_by_default():
                 r[1] for r in rows if r[3] == "0A" and r[1].endswith(f":{server.port:04X}")
             ]
             assert listening == [entry]
+
+
+# -- faults after the N-th message (what `labrl emulate --fault` sets) -----------------------
+def test_reply_delay_after_n_messages(emu, rm):
+    from tests.conftest import open_visa
+
+    emu.awg.faults = FaultConfig(reply_delay_s=0.4, delay_after_commands=2)
+    awg = open_visa(rm, emu.awg_resource)
+    times = []
+    for _ in range(4):
+        t0 = time.monotonic()
+        awg.query("*OPC?")
+        times.append(time.monotonic() - t0)
+    assert max(times[:2]) < 0.3 and min(times[2:]) >= 0.4, times
+    awg.close()
+
+
+def test_error_after_n_messages_is_queued_with_the_next_one(emu, rm):
+    from tests.conftest import open_visa
+
+    awg = open_visa(rm, emu.awg_resource)
+    error = (-300, "Device-specific error")
+    emu.awg.faults = FaultConfig(inject_error=error, error_after_commands=2)
+    awg.write("*CLS")
+    assert awg.query("SYSTem:ERRor:NEXT?") == '0,"No error"'  # messages 1 and 2: none yet
+    awg.write("CLOCk:SRATe 25e9")  # message 3 "fails" (and runs)
+    assert awg.query("SYSTem:ERRor:NEXT?") == '-300,"Device-specific error"'
+    assert awg.query("SYSTem:ERRor:NEXT?") == '0,"No error"'
+    awg.close()
+
+
+def test_truncate_after_n_messages_cuts_the_first_block_after_them(emu, rm):
+    import pyvisa
+
+    from tests.conftest import open_visa
+
+    awg = open_visa(rm, emu.awg_resource, timeout_ms=500)
+    awg.write('WLISt:WAVeform:NEW "w",100')
+    assert awg.query("*OPC?") == "1"  # a query: the write has landed before the faults are set
+    emu.awg.faults = FaultConfig(truncate_next_block=True, truncate_after_commands=1)
+    query = 'WLISt:WAVeform:DATA? "w"'
+    assert len(awg.query_binary_values(query, datatype="f")) == 100  # message 1: whole
+    with pytest.raises(pyvisa.errors.VisaIOError):
+        awg.query_binary_values(query, datatype="f")  # message 2: cut in half
+    awg.close()
+
+
+def test_fault_items_map_onto_the_config():
+    from sim_backend.emulator.faults import faults_from_specs
+
+    faults = faults_from_specs(
+        ["awg.slow-after=300:2.5", "awg.drop-after=7", "scope.error-after=4:-222"]
+    )
+    assert faults["awg"] == FaultConfig(
+        reply_delay_s=2.5, delay_after_commands=300, drop_after_commands=7
+    )
+    assert faults["scope"] == FaultConfig(
+        inject_error=(-222, "Data out of range; injected"), error_after_commands=4
+    )
+    assert faults_from_specs([]) == {"awg": FaultConfig(), "scope": FaultConfig()}
+    with pytest.raises(ValueError):
+        FaultConfig(delay_after_commands=-1)

@@ -1,17 +1,25 @@
 """``labrl emulate``: serve the emulated AWG70002A and DPO72304SX until Ctrl-C.
 
 Contributed to the core's typer app through the ``labrl.commands`` entry point.
+Bad arguments (a fault that does not parse, an address that is not on this
+machine, a port in use) end with one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
 
+import errno
+import functools
 import ipaddress
 import signal
 import threading
+from collections.abc import Callable
+from typing import Any
 
 import typer
 
-from labrl.errors import InputError
+from labrl.errors import Error, InputError
+
+from .faults import FAULT_KINDS, FaultSpecError, faults_from_specs
 
 
 def _is_loopback(host: str) -> bool:
@@ -21,6 +29,29 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def _check_host(host: str) -> None:
+    """An IP address or ``localhost``: a name would be looked up (traffic off the machine)."""
+    if host == "localhost":
+        return
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise InputError(
+            f"--host {host!r}: expected an IP address of this machine (e.g. 127.0.0.1) or localhost"
+        ) from None
+
+
+def _bind_error(host: str, awg_port: int, scope_port: int, exc: OSError) -> InputError:
+    """One line for a listening socket that could not be bound."""
+    name = getattr(exc, "server_name", "")
+    port = {"awg": awg_port, "scope": scope_port}.get(name)
+    if exc.errno == errno.EADDRINUSE and port is not None:
+        return InputError(f"--{name}-port {port}: the port is in use on {host}")
+    if exc.errno == errno.EADDRNOTAVAIL:
+        return InputError(f"--host {host}: not an address of this machine")
+    return InputError(f"cannot listen on {host} (ports {awg_port}, {scope_port}): {exc.strerror}")
 
 
 def recipe_snippet(awg_resource: str, scope_resource: str) -> str:
@@ -37,28 +68,63 @@ def recipe_snippet(awg_resource: str, scope_resource: str) -> str:
     )
 
 
+def _reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except Error as exc:
+            typer.echo(f"labrl: error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+
+    return wrapper
+
+
+_FAULT_HELP = (
+    "Inject a fault, INSTRUMENT.KIND=ARGS with INSTRUMENT awg or scope (repeatable; messages "
+    "are counted per instrument from the start): "
+    + "; ".join(f"{kind}={args}: {what}" for kind, (args, what) in FAULT_KINDS.items())
+    + ". E.g. --fault awg.slow-after=300:2.5"
+)
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``emulate`` command to ``app``."""
 
     @app.command()
+    @_reports_errors
     def emulate(
         host: str = typer.Option(
-            "127.0.0.1", help="Address to listen on; anything but loopback exposes the bench."
+            "127.0.0.1",
+            help="IP address to listen on (or localhost); anything but loopback exposes the bench.",
         ),
         awg_port: int = typer.Option(0, min=0, max=65535, help="AWG port (0: any free port)."),
         scope_port: int = typer.Option(0, min=0, max=65535, help="Scope port (0: any free port)."),
         seed: int = typer.Option(0, help="Seed of the detector noise and trigger jitter."),
+        fault: list[str] = typer.Option(  # noqa: B006 - typer reads the default
+            [], "--fault", metavar="INSTRUMENT.KIND=ARGS", help=_FAULT_HELP
+        ),
     ) -> None:
         """Serve an emulated AWG70002A and DPO72304SX (optical bench between them) until Ctrl-C."""
         from . import EmulatorConfig, start_emulator
 
-        config = EmulatorConfig(host=host, awg_port=awg_port, scope_port=scope_port, seed=seed)
+        _check_host(host)
+        try:
+            faults = faults_from_specs(fault)
+        except FaultSpecError as exc:
+            raise InputError(f"--fault {exc.spec}: {exc}") from None
+        config = EmulatorConfig(
+            host=host,
+            awg_port=awg_port,
+            scope_port=scope_port,
+            seed=seed,
+            awg_faults=faults["awg"],
+            scope_faults=faults["scope"],
+        )
         try:
             emu = start_emulator(config)
-        except OSError as e:
-            raise InputError(
-                f"cannot listen on {host} (ports {awg_port}, {scope_port}): {e}"
-            ) from e
+        except OSError as exc:
+            raise _bind_error(host, awg_port, scope_port, exc) from None
         stop = threading.Event()
 
         def _on_signal(signum, frame):  # noqa: ARG001 - signal handler signature
@@ -70,6 +136,8 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"warning: listening on {host}: reachable from the network", err=True)
             typer.echo(f"AWG70002A:  {emu.awg_resource}")
             typer.echo(f"DPO72304SX: {emu.scope_resource}")
+            for item in fault:
+                typer.echo(f"fault: {item}")
             typer.echo(recipe_snippet(emu.awg_resource, emu.scope_resource))
             typer.echo("Serving; press Ctrl-C to stop.", err=True)
             while not stop.wait(0.2):

@@ -108,8 +108,9 @@ class InstrumentServer:
         lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             lsock.bind((self.host, self.port))
-        except OSError:
+        except OSError as exc:
             lsock.close()
+            exc.server_name = self.name  # which of the servers could not listen
             raise
         lsock.listen(8)
         lsock.settimeout(0.2)
@@ -221,15 +222,17 @@ class InstrumentServer:
 
     def _handle(self, conn: Connection, msg: bytes) -> bool:
         """Execute one message and send its reply; False if the connection must end."""
+        state = self._faults
+        state.receive()
         parts, log = self.instrument.execute(msg, conn)
         self.command_log.append(log)
-        state = self._faults
         injected = state.take_error()
         if injected is not None:
             self.instrument.push_error(*injected)
         if parts:
-            if state.config.reply_delay_s > 0:
-                time.sleep(state.config.reply_delay_s)
+            delay_s = state.reply_delay_s()
+            if delay_s > 0:
+                time.sleep(delay_s)
             reply = b";".join(parts) + b"\n"
             if any(isinstance(p, BlockBytes) for p in parts) and state.take_truncate():
                 reply = _truncate(parts)
@@ -240,7 +243,7 @@ class InstrumentServer:
                 conn.sock.sendall(reply)
             finally:
                 conn.sock.settimeout(0.2)
-        if state.count_message():
+        if state.take_drop():
             with contextlib.suppress(OSError):
                 conn.sock.shutdown(socket.SHUT_RDWR)
             return False
