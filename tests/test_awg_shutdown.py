@@ -159,7 +159,8 @@ def test_backend_close_of_an_awg_never_reached_does_not_raise(emu):
     with pytest.raises(InstrumentError, match="refused"):
         backend.open()
     backend.close()  # nothing was switched on: nothing to verify
-    assert f"::{port}::" in backend.resources()[0]
+    assert backend.resources() == [emu.awg_resource, emu.scope_resource]
+    assert f"::{port}::" in emu.awg_resource
 
 
 def run_args(emu, out: Path, *more: str) -> list[str]:

@@ -10,7 +10,7 @@ the ``awg-osc`` backend's drivers run end to end without hardware.
 ...     print(emu.awg_resource, emu.scope_resource)
 TCPIP0::127.0.0.1::40123::SOCKET TCPIP0::127.0.0.1::40125::SOCKET
 
-:class:`EmulatorConfig` fields (defaults are the experiment's, PAPER_NOTES.md):
+:class:`EmulatorConfig` fields (defaults: the experiment of Kanno & Uchida 2022, Fig. 2b):
 
 - ``host`` (``"127.0.0.1"``), ``awg_port`` / ``scope_port`` (0: ephemeral).
 - ``chain``: :class:`sim_backend.optics.OpticalChain` (30 dB, V_pi 4 V,

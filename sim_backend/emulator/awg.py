@@ -38,6 +38,8 @@ import numpy as np
 from .optical_bench import OpticalBench, Play
 from .scpi import Request, ScpiError, ScpiInstrument, ieee_block, nr3_awg
 
+# The instrument's specification, written here apart from labrl.instrument_limits on purpose:
+# the emulator is an independent model the drivers' limits are tested against.
 SRATE_MIN_HZ = 1.49e3
 SRATE_MAX_HZ = 25e9
 AMPLITUDE_MIN_VPP = 0.25

@@ -1,4 +1,4 @@
-"""The optical bench between the emulated AWG and scope (wiring of HW_CONTRACT.md).
+"""The optical bench between the emulated AWG and scope, wired as in the experiment.
 
 AWG channel 1 analog out -> amplifier -> MZM -> photodetector -> scope CH1;
 AWG channel 1 marker 1 (1.0 V high, 0 V low) -> scope CH2. The physics is
