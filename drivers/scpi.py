@@ -332,8 +332,17 @@ _managers: dict[str, pyvisa.ResourceManager] = {}
 
 
 def resource_manager(visa_library: str = "@py") -> pyvisa.ResourceManager:
-    """The shared ResourceManager of ``visa_library`` (``"@py"``, ``"@ivi"``, a path)."""
+    """The shared ResourceManager of ``visa_library`` (``"@py"``, ``"@ivi"``, a path).
+
+    PyVISA hands out one ResourceManager per library, so anyone's ``close()``
+    closes it for every user: a closed one is replaced by a new one.
+    """
     rm = _managers.get(visa_library)
+    if rm is not None:
+        try:
+            rm.session  # noqa: B018 - raises InvalidSession once closed
+        except pyvisa.errors.InvalidSession:
+            rm = None
     if rm is None:
         try:
             rm = pyvisa.ResourceManager(visa_library)

@@ -218,3 +218,14 @@ def test_ctrl_c_while_an_awg_reply_is_pending_leaves_the_output_off(emu, tmp_pat
     first_off = log.index("OUTPut1:STATe OFF")
     assert first_off <= 1 and "*IDN?" not in log, log  # at most the step's message in flight
     assert log[-5:] == SHUTDOWN
+
+
+def test_resource_manager_closed_underneath_a_fresh_session_still_switches_off(emu):
+    import pyvisa
+
+    awg = playing_awg(emu)
+    pyvisa.ResourceManager("@py").close()  # PyVISA's one manager per library: the driver's too
+    awg.safe_shutdown(verify_timeout_s=3.0)
+    assert not emu.awg.channels[1].output and emu.awg.run_state == 0
+    assert emu.awg.command_log[-5:] == SHUTDOWN
+    awg.close()
