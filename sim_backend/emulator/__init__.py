@@ -24,6 +24,17 @@ TCPIP0::127.0.0.1::40123::SOCKET TCPIP0::127.0.0.1::40125::SOCKET
 - ``block_timeout_s`` (0.5): an incoming block that stops short of its
   length and stays silent this long is discarded with error -161.
 - ``awg_faults``, ``scope_faults``: :class:`FaultConfig` (all off).
+- ``bench_faults``: :class:`BenchFaults` (stale waveform, no trigger, swapped
+  channels; all off).
+- ``timing``: a :class:`TimingProfile` or a profile name, ``"none"`` (as fast
+  as the emulator computes), ``"lan"`` or ``"paper"`` (:mod:`.timing`); its
+  ``scope_rearm_s`` replaces ``arming_time_s`` when given.
+- ``awg_length_max`` (2e9): ``WLISt:WAVeform:LMAXimum?``;
+  ``scope_record_max`` (1e7): the longest record the scope accepts.
+
+Noise is reproducible: the generator restarts from ``seed`` whenever a client
+connects to the scope while no other is connected, so two runs with the same
+seeds against one emulator see the same noise.
 """
 
 from __future__ import annotations
@@ -34,19 +45,24 @@ from dataclasses import dataclass, field
 
 from sim_backend.optics import OpticalChain
 
-from .awg import AwgInstrument
-from .faults import FaultConfig
+from .awg import LENGTH_MAX, AwgInstrument
+from .faults import BenchFaults, FaultConfig
 from .optical_bench import OpticalBench, Play
-from .scope import ScopeInstrument
+from .scope import RECORD_MAX, ScopeInstrument
+from .timing import PROFILES, TimingProfile, timing_profile
 from .transport import InstrumentServer
 
 __all__ = [
+    "PROFILES",
+    "BenchFaults",
     "EmulatorConfig",
     "EmulatorHandle",
     "FaultConfig",
     "Play",
+    "TimingProfile",
     "running_emulator",
     "start_emulator",
+    "timing_profile",
 ]
 
 
@@ -67,6 +83,10 @@ class EmulatorConfig:
     block_timeout_s: float = 0.5
     awg_faults: FaultConfig = field(default_factory=FaultConfig)
     scope_faults: FaultConfig = field(default_factory=FaultConfig)
+    bench_faults: BenchFaults = field(default_factory=BenchFaults)
+    timing: TimingProfile | str = "none"
+    awg_length_max: int = LENGTH_MAX
+    scope_record_max: int = RECORD_MAX
 
 
 @dataclass
@@ -103,6 +123,7 @@ class EmulatorHandle:
 def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     """Start both servers (call ``close()`` on the handle to stop them)."""
     cfg = config or EmulatorConfig()
+    timing = cfg.timing if isinstance(cfg.timing, TimingProfile) else timing_profile(cfg.timing)
     optical_bench = OpticalBench(
         cfg.chain,
         cable_delay_ns=cfg.cable_delay_ns,
@@ -110,9 +131,17 @@ def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
         marker_high_v=cfg.marker_high_v,
         scope_noise_v=cfg.scope_noise_v,
         seed=cfg.seed,
+        marker_wired=not cfg.bench_faults.no_trigger,
+        swapped_channels=cfg.bench_faults.swapped_channels,
     )
-    awg_model = AwgInstrument(optical_bench)
-    scope_model = ScopeInstrument(optical_bench, arming_time_s=cfg.arming_time_s)
+    awg_model = AwgInstrument(
+        optical_bench, cfg.awg_length_max, stale_waveform=cfg.bench_faults.stale_waveform
+    )
+    arming_s = cfg.arming_time_s if timing.scope_rearm_s is None else timing.scope_rearm_s
+    scope_model = ScopeInstrument(
+        optical_bench, arming_time_s=arming_s, record_max=cfg.scope_record_max
+    )
+    awg_model.timing = scope_model.timing = timing
     optical_bench.scope = scope_model
     awg = InstrumentServer(
         awg_model, cfg.host, cfg.awg_port, cfg.awg_faults, cfg.block_timeout_s, name="awg"
@@ -129,6 +158,7 @@ def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     except OSError:
         awg.close()
         raise
+    scope.on_session = optical_bench.reseed
     return EmulatorHandle(cfg, optical_bench, awg, scope)
 
 

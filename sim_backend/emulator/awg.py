@@ -55,12 +55,13 @@ GRANULARITY = 1
 class Waveform:
     """One waveform-list entry: float32 samples and a marker byte per sample."""
 
-    __slots__ = ("name", "data", "markers")
+    __slots__ = ("name", "data", "markers", "writes")
 
     def __init__(self, name: str, size: int):
         self.name = name
         self.data = np.zeros(size, dtype=np.float32)
         self.markers = np.zeros(size, dtype=np.uint8)
+        self.writes = 0  # data writes received
 
 
 class Channel:
@@ -81,8 +82,17 @@ class AwgInstrument(ScpiInstrument):
     idn = "TEKTRONIX,AWG70002A,B030597,FV:7.1.0170.0"
     options = "225"  # 25 GS/s sample rate option
 
-    def __init__(self, optical_bench: OpticalBench):
+    def __init__(
+        self,
+        optical_bench: OpticalBench,
+        length_max: int = LENGTH_MAX,
+        stale_waveform: bool = False,
+    ):
         self.optical_bench = optical_bench
+        #: ``WLISt:WAVeform:LMAXimum?``: the longest waveform, samples.
+        self.length_max = int(length_max)
+        #: Fault: data writes after a waveform's first are acknowledged but not applied.
+        self.stale_waveform = stale_waveform
         self.waveforms: dict[str, Waveform] = {}
         self.sample_rate_hz = SRATE_MAX_HZ
         self.channels = {1: Channel(), 2: Channel()}
@@ -161,7 +171,7 @@ class AwgInstrument(ScpiInstrument):
         t.add("WLISt:WAVeform:DELete", set=self._delete)
         t.add("WLISt:WAVeform:LENGth", query=self._length)
         t.add("WLISt:WAVeform:LMINimum", query=lambda r: str(LENGTH_MIN))
-        t.add("WLISt:WAVeform:LMAXimum", query=lambda r: str(LENGTH_MAX))
+        t.add("WLISt:WAVeform:LMAXimum", query=lambda r: str(self.length_max))
         t.add("WLISt:WAVeform:GRANularity", query=lambda r: str(GRANULARITY))
         t.add("WLISt:LIST", query=self._list)
         t.add("WLISt:SIZE", query=lambda r: str(len(self.waveforms)))
@@ -199,7 +209,7 @@ class AwgInstrument(ScpiInstrument):
     def _new(self, r: Request) -> None:
         r.expect(2, 3)
         name = r.string(0)
-        size = r.integer(1, LENGTH_MIN, LENGTH_MAX, what="waveform size")
+        size = r.integer(1, LENGTH_MIN, self.length_max, what="waveform size")
         if size > LENGTH_EMULATED_MAX:
             raise ScpiError(-223, f"the emulator holds at most {LENGTH_EMULATED_MAX} samples")
         if not name:
@@ -226,6 +236,10 @@ class AwgInstrument(ScpiInstrument):
         if not np.all(np.abs(values) <= 1.0):  # also catches NaN
             bad = int(np.flatnonzero(~(np.abs(values) <= 1.0))[0])
             raise ScpiError(-222, f"sample {start + bad} = {values[bad]} outside [-1, 1]")
+        self.charge(self.timing.awg_commit(size))
+        wfm.writes += 1
+        if self.stale_waveform and wfm.writes > 1:
+            return  # the fault: acknowledged, never applied
         wfm.data[start : start + size] = values
 
     def _data_query(self, r: Request) -> bytes:
@@ -248,6 +262,7 @@ class AwgInstrument(ScpiInstrument):
             raise ScpiError(-161, f"block holds {values.shape[0]} bytes, size says {size}")
         if start + size > wfm.markers.shape[0]:
             raise ScpiError(-222, f"samples {start}..{start + size - 1} beyond the waveform length")
+        self.charge(self.timing.awg_commit(size))
         wfm.markers[start : start + size] = values & 0xC0
 
     def _marker_query(self, r: Request) -> bytes:

@@ -19,7 +19,14 @@ import typer
 
 from labrl.errors import Error, InputError
 
-from .faults import FAULT_KINDS, FaultSpecError, faults_from_specs
+from .faults import (
+    BENCH_FAULT_KINDS,
+    FAULT_KINDS,
+    FaultSpecError,
+    bench_faults_from_specs,
+    faults_from_specs,
+)
+from .timing import PROFILES
 
 
 def _is_loopback(host: str) -> bool:
@@ -84,7 +91,9 @@ _FAULT_HELP = (
     "Inject a fault, INSTRUMENT.KIND=ARGS with INSTRUMENT awg or scope (repeatable; messages "
     "are counted per instrument from the start): "
     + "; ".join(f"{kind}={args}: {what}" for kind, (args, what) in FAULT_KINDS.items())
-    + ". E.g. --fault awg.slow-after=300:2.5"
+    + "; or a fault of the bench, by name: "
+    + "; ".join(f"{name}: {what}" for name, what in BENCH_FAULT_KINDS.items())
+    + ". E.g. --fault awg.slow-after=300:2.5, --fault no-trigger"
 )
 
 
@@ -100,7 +109,18 @@ def register(app: typer.Typer) -> None:
         ),
         awg_port: int = typer.Option(0, min=0, max=65535, help="AWG port (0: any free port)."),
         scope_port: int = typer.Option(0, min=0, max=65535, help="Scope port (0: any free port)."),
-        seed: int = typer.Option(0, help="Seed of the detector noise and trigger jitter."),
+        seed: int = typer.Option(
+            0,
+            help="Seed of the detector noise and trigger jitter; the noise restarts from it at "
+            "each new session, so runs with the same seeds give the same episodes.",
+        ),
+        timing: str = typer.Option(
+            "none",
+            metavar="|".join(PROFILES),
+            help="Instrument timing model: none (as fast as this machine), lan (a well-tuned "
+            "gigabit lab) or paper (about the paper's 0.5 s per one-trial step); "
+            "docs/instrument_timing.md.",
+        ),
         fault: list[str] = typer.Option(  # noqa: B006 - typer reads the default
             [], "--fault", metavar="INSTRUMENT.KIND=ARGS", help=_FAULT_HELP
         ),
@@ -109,8 +129,11 @@ def register(app: typer.Typer) -> None:
         from . import EmulatorConfig, start_emulator
 
         _check_host(host)
+        if timing not in PROFILES:
+            raise InputError(f"--timing {timing!r}: expected one of {', '.join(PROFILES)}")
+        bench_faults, instrument_faults = bench_faults_from_specs(fault)
         try:
-            faults = faults_from_specs(fault)
+            faults = faults_from_specs(instrument_faults)
         except FaultSpecError as exc:
             raise InputError(f"--fault {exc.spec}: {exc}") from None
         config = EmulatorConfig(
@@ -120,6 +143,8 @@ def register(app: typer.Typer) -> None:
             seed=seed,
             awg_faults=faults["awg"],
             scope_faults=faults["scope"],
+            bench_faults=bench_faults,
+            timing=timing,
         )
         try:
             emu = start_emulator(config)
@@ -136,6 +161,7 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"warning: listening on {host}: reachable from the network", err=True)
             typer.echo(f"AWG70002A:  {emu.awg_resource}")
             typer.echo(f"DPO72304SX: {emu.scope_resource}")
+            typer.echo(f"timing: {timing}, seed: {seed}")
             for item in fault:
                 typer.echo(f"fault: {item}")
             typer.echo(recipe_snippet(emu.awg_resource, emu.scope_resource))

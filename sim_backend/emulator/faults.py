@@ -18,6 +18,16 @@ On the command line (``labrl emulate --fault``) each fault is one
 ==============================  ===================================================
 
 and the same with ``scope.`` (``N`` >= 0, except ``drop-after``: N >= 1).
+
+Faults of the bench itself (:class:`BenchFaults`, ``EmulatorConfig.bench_faults``),
+given by name alone, for ``labrl doctor`` to find:
+
+==============================  ===================================================
+``stale-waveform``              the AWG acknowledges waveform data writes after the
+                                first to a waveform but does not apply them
+``no-trigger``                  marker 1 is not wired to the scope
+``swapped-channels``            detector and marker cables swapped at the scope
+==============================  ===================================================
 """
 
 from __future__ import annotations
@@ -128,6 +138,36 @@ FAULT_KINDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: Bench fault names: what each does (``labrl emulate --fault NAME``).
+BENCH_FAULT_KINDS: dict[str, str] = {
+    "stale-waveform": "AWG data writes after the first are ignored (a stale waveform plays)",
+    "no-trigger": "marker 1 is not wired to the scope's trigger channel",
+    "swapped-channels": "the detector and marker cables are swapped at the scope",
+}
+
+
+@dataclass(frozen=True)
+class BenchFaults:
+    """What is broken on the bench between the instruments (all off by default).
+
+    Attributes:
+        stale_waveform: data writes to a waveform after its first are acknowledged, not applied.
+        no_trigger: AWG marker 1 reaches no scope input.
+        swapped_channels: the detector is on scope CH2 and marker 1 on CH1.
+    """
+
+    stale_waveform: bool = False
+    no_trigger: bool = False
+    swapped_channels: bool = False
+
+
+def bench_faults_from_specs(specs: list[str]) -> tuple[BenchFaults, list[str]]:
+    """Split ``--fault`` items into the bench faults named and the instruments' items."""
+    names = [s.strip() for s in specs if s.strip() in BENCH_FAULT_KINDS]
+    rest = [s for s in specs if s.strip() not in BENCH_FAULT_KINDS]
+    return BenchFaults(**{n.replace("-", "_"): True for n in names}), rest
+
+
 class FaultSpecError(ValueError):
     """A ``--fault`` item that does not parse; the message says what is expected.
 
@@ -141,6 +181,8 @@ class FaultSpecError(ValueError):
 def _expected(kind: str | None = None) -> str:
     kinds = [kind] if kind in FAULT_KINDS else list(FAULT_KINDS)
     forms = ", ".join(f"{{awg,scope}}.{k}={FAULT_KINDS[k][0]}" for k in kinds)
+    if kind not in FAULT_KINDS:
+        forms += " or one of " + ", ".join(BENCH_FAULT_KINDS)
     return f"expected {forms}"
 
 

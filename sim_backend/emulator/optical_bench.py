@@ -14,6 +14,14 @@ triggers on its edge source; the CH1 signal reaches the scope
 jitter of ``trigger_jitter_ps`` rms (the record's time base moves with it).
 Between plays the analog output rests at its offset voltage and the markers
 are low, so a marker that is high at sample 0 gives a rising edge at t = 0.
+
+Wiring faults (:class:`~.faults.BenchFaults`): ``no_trigger`` leaves marker 1
+unconnected (CH2 sees 0 V), ``swapped_channels`` puts the detector on CH2 and
+the marker on CH1.
+
+Noise: :meth:`OpticalBench.reseed` restarts the generator from the seed (the
+scope calls it when a session opens with no other open, so two runs against
+one emulator draw the same noise).
 """
 
 from __future__ import annotations
@@ -55,15 +63,32 @@ class OpticalBench:
         marker_high_v: float = 1.0,
         scope_noise_v: float = 0.5e-3,
         seed: int | None = 0,
+        marker_wired: bool = True,
+        swapped_channels: bool = False,
     ):
         self.chain = chain
         self.cable_delay_s = cable_delay_ns * 1e-9
         self.trigger_jitter_s = trigger_jitter_ps * 1e-12
         self.marker_high_v = marker_high_v
         self.scope_noise_v = scope_noise_v
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+        self.marker_wired = marker_wired
+        self.swapped_channels = swapped_channels
         self.scope = None  # set by the emulator; must have on_play(play) / on_continuous()
         self.continuous: Play | None = None
+
+    def reseed(self) -> None:
+        """Restart the noise and jitter generator from the seed (fresh entropy if None)."""
+        self.rng = np.random.default_rng(self.seed)
+
+    def _source(self, channel: int) -> int:
+        """What reaches scope input ``channel``: 1 the detector, 2 marker 1, 0 nothing."""
+        if self.swapped_channels and channel in (1, 2):
+            channel = 3 - channel
+        if channel == 2 and not self.marker_wired:
+            return 0
+        return channel if channel in (1, 2) else 0
 
     # -- events from the AWG -------------------------------------------------
     def play(self, play: Play) -> None:
@@ -105,6 +130,7 @@ class OpticalBench:
 
     def channel_volts(self, play: Play, channel: int, times_s: np.ndarray) -> np.ndarray:
         """Noise-free signal at scope input ``channel`` (1-4) at scope times ``times_s``, V."""
+        channel = self._source(channel)
         if channel == 1:
             return self.detector_volts(play, times_s - self.cable_delay_s)
         if channel == 2:
@@ -114,7 +140,7 @@ class OpticalBench:
     def noise_volts(self, channel: int) -> float:
         """Rms noise at a scope input: the detector's plus the scope's own, V."""
         own = self.scope_noise_v
-        if channel == 1:
+        if self._source(channel) == 1:
             return float(np.hypot(self.chain.noise_v, own))
         return own
 
@@ -125,6 +151,7 @@ class OpticalBench:
         carry signals; the others never trigger.
         """
         dt = 1.0 / play.sample_rate_hz
+        channel = self._source(channel)
         if channel == 2:
             m = play.marker1.astype(bool)
             if not 0.0 < level_v < self.marker_high_v:

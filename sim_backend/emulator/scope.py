@@ -122,9 +122,16 @@ class ScopeInstrument(ScpiInstrument):
     events_need_esr = True
     supports_header = True
 
-    def __init__(self, optical_bench: OpticalBench, arming_time_s: float = 1e-3):
+    def __init__(
+        self,
+        optical_bench: OpticalBench,
+        arming_time_s: float = 1e-3,
+        record_max: int = RECORD_MAX,
+    ):
         self.optical_bench = optical_bench
         self.arming_time_s = arming_time_s
+        #: Longest record, points (``HORizontal:MODE:RECOrdlength`` refuses more with -222).
+        self.record_max = int(record_max)
         self.record: Record | None = None
         self.missed_triggers = 0
         self._set_defaults()
@@ -302,6 +309,7 @@ class ScopeInstrument(ScpiInstrument):
         if n <= 0:
             raise ScpiError(-222, f"DATa:STARt {self.data_start} beyond the record ({rec.length})")
         codes = self.codes(rec, self.data_source)[start : start + n]
+        self.charge(self.timing.scope_record(n))
         if self.byt_nr == 1:
             values = np.rint(codes).astype(np.int16)
         else:
@@ -501,13 +509,13 @@ class ScopeInstrument(ScpiInstrument):
 
     def _rl_set(self, r: Request) -> None:
         r.expect(1)
-        self.record_length = r.integer(0, RECORD_MIN, RECORD_MAX, what="record length")
+        self.record_length = r.integer(0, RECORD_MIN, self.record_max, what="record length")
 
     def _hscale_set(self, r: Request) -> None:
         r.expect(1)
         scale = r.number(0, 1e-12, 1e3, "S", what="horizontal scale")
         n = int(round(scale * 10 * self.sample_rate_hz))
-        if not RECORD_MIN <= n <= RECORD_MAX:
+        if not RECORD_MIN <= n <= self.record_max:
             raise ScpiError(-222, f"{scale:g} s/div needs {n} points at this sample rate")
         self.record_length = n
 

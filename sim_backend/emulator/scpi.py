@@ -31,6 +31,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from .timing import TimingProfile
+
 # --------------------------------------------------------------------------- errors
 
 #: Standard SCPI error messages by code.
@@ -671,6 +673,9 @@ class ScpiInstrument:
         self.header_on = False
         self.verbose = True
         self._opc_armed = False
+        #: The timing model (:mod:`.timing`); handlers charge their operation's time to it.
+        self.timing = TimingProfile()
+        self._charged_s = 0.0
         self._add_common()
         self.build()
 
@@ -704,6 +709,17 @@ class ScpiInstrument:
 
     def on_power_on(self) -> None:
         """Extra power-on behaviour (e.g. the scope's event queue entry)."""
+
+    # -- timing --------------------------------------------------------------
+    def charge(self, seconds: float) -> None:
+        """Add an operation's modelled time to the message being handled (lock held)."""
+        self._charged_s += seconds
+
+    def take_charge(self) -> float:
+        """The time charged since the last call, s (read by the server after each message)."""
+        with self.lock:
+            charged, self._charged_s = self._charged_s, 0.0
+        return charged
 
     # -- status ------------------------------------------------------------
     def push_error(self, code: int, text: str | None = None) -> None:

@@ -8,6 +8,11 @@ block that stops short of its announced length and then stays silent for
 ``block_timeout_s`` is discarded with error -161 instead of hanging the
 connection. Every accepted socket gets ``TCP_NODELAY``: with Nagle's
 algorithm on, a short reply can wait for the peer's delayed ACK (tens of ms).
+
+Timing: with an active :class:`~.timing.TimingProfile` on the instrument, a
+message is answered (or the next one read) no earlier than its modelled cost
+after it arrived (:mod:`.timing`). ``on_session`` (if set) is called when a
+client connects while no other client is connected.
 """
 
 from __future__ import annotations
@@ -71,6 +76,8 @@ class InstrumentServer:
         self.name = name
         self.block_timeout_s = block_timeout_s
         self.command_log: list[str] = []
+        #: Called (no arguments) when a client connects while no other is connected.
+        self.on_session: Any = None
         self._faults = FaultState(faults or FaultConfig())
         self._stop = threading.Event()
         self._lsock: socket.socket | None = None
@@ -164,7 +171,10 @@ class InstrumentServer:
                 break
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._conns_lock:
+                first = not any(_open(s) for s in self._conns)
                 self._conns.add(sock)
+            if first and self.on_session is not None:
+                self.on_session()
             t = threading.Thread(
                 target=self._serve, args=(sock,), name=f"{self.name}-conn", daemon=True
             )
@@ -224,11 +234,20 @@ class InstrumentServer:
         """Execute one message and send its reply; False if the connection must end."""
         state = self._faults
         state.receive()
+        t_arrived = time.monotonic()
         parts, log = self.instrument.execute(msg, conn)
         self.command_log.append(log)
         injected = state.take_error()
         if injected is not None:
             self.instrument.push_error(*injected)
+        timing = self.instrument.timing
+        charged = self.instrument.take_charge()
+        if timing.active:
+            out = sum(len(p) + 1 for p in parts)
+            cost = timing.message_latency_s + timing.transfer_s(len(msg) + 1 + out) + charged
+            wait_s = t_arrived + cost - time.monotonic()
+            if wait_s > 0:
+                time.sleep(wait_s)
         if parts:
             delay_s = state.reply_delay_s()
             if delay_s > 0:
@@ -248,6 +267,15 @@ class InstrumentServer:
                 conn.sock.shutdown(socket.SHUT_RDWR)
             return False
         return True
+
+
+def _open(sock: socket.socket) -> bool:
+    """False once the peer has closed ``sock`` (EOF waiting) or it is unusable."""
+    try:
+        r, _, _ = select.select([sock], [], [], 0)
+        return not (r and sock.recv(1, socket.MSG_PEEK) == b"")
+    except (OSError, ValueError):
+        return False
 
 
 def _truncate(parts: list[bytes]) -> bytes:
