@@ -79,16 +79,18 @@ from pydantic_core import PydanticCustomError
 from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A, OFF_VERIFY_TIMEOUT_S, SAMPLE_RATE_HZ
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.dpo72304sx import DPO72304SX
-from drivers.scpi import ConnectionLost, InstrumentTimeout
+from drivers.scpi import ConnectionLost, InstrumentTimeout, ScpiError
 from drivers.waveform import (
     Layout,
+    StepResponse,
+    analyse_steps,
     extract_nodes,
     find_preamble,
     guard_samples,
     refine_start,
 )
 from labrl.backend import ReservoirBackend
-from labrl.errors import InstrumentError, SafetyError
+from labrl.errors import InputError, InstrumentError, SafetyError
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +200,33 @@ class AwgOscSettings(_Section):
     )
     retries: int = Field(3, ge=0, le=100, description="retries of a step after a timeout/lost link")
     retry_delay_s: float = Field(0.5, ge=0, le=600, description="pause before a retry, s")
+    max_trials: int = Field(
+        64,
+        ge=1,
+        le=4096,
+        description="most trials B multiplexed in one waveform and one capture "
+        "(the instruments' waveform and record lengths limit it too)",
+    )
+    segment_guard_ns: float | None = Field(
+        None,
+        ge=0,
+        le=1000,
+        description="zero time between input segments, ns; null: measured at open from the "
+        "detector's step response",
+    )
+    settle_noise_fraction: float = Field(
+        0.5,
+        gt=0,
+        le=10,
+        description="the guard ends where a full-scale step's residual is below this "
+        "fraction of the node-state noise",
+    )
+    max_settle_ns: float = Field(
+        8.0, gt=0, le=100, description="longest step-response settling time accepted, ns"
+    )
+    settle_repeats: int = Field(
+        8, ge=2, le=1000, description="captures averaged to measure the step response"
+    )
 
     @field_validator("amplitude_vpp")
     @classmethod
@@ -232,7 +261,18 @@ class AwgOscSettings(_Section):
                 )
         if self.scope.signal_channel == self.scope.trigger_channel:
             raise ValueError("scope.signal_channel and scope.trigger_channel must differ")
+        half_period = step_half_period(reservoir.node_interval_ns, self.max_settle_ns)
+        if 2 * half_period > reservoir.nodes:
+            raise ValueError(
+                f"max_settle_ns {self.max_settle_ns:g} needs a step pattern of "
+                f"{2 * half_period} nodes, more than the {reservoir.nodes} of one input"
+            )
         return self
+
+
+def step_half_period(node_interval_ns: float, max_settle_ns: float) -> int:
+    """Nodes per half-period of the step pattern: the longest settling plus 4 plateau nodes."""
+    return int(math.ceil(max_settle_ns / node_interval_ns)) + 4
 
 
 # ---------------------------------------------------------------------------
@@ -283,6 +323,13 @@ class AwgOscBackend(ReservoirBackend):
         self._closed = False
         self._buf = np.zeros(self.n_nodes * self.awg_spn, dtype=np.float32)
         self._template = np.zeros(0)
+        #: Input segments the waveform holds (B of the last layout).
+        self.capacity = 1
+        #: Node intervals of zero between segments (set when capacity > 1).
+        self.guard_nodes = 0
+        self.step_response: StepResponse | None = None
+        #: AWG waveform length limits read at open: LMINimum, LMAXimum, GRANularity.
+        self.awg_length_limits: tuple[int, int, int] | None = None
         self._reset_stats()
         self.last_record: np.ndarray | None = None
         self.last_start: int | None = None
@@ -397,8 +444,193 @@ class AwgOscBackend(ReservoirBackend):
             self._make_instruments()
         self.awg.open()
         self.scope.open()
+        self.read_awg_limits()
+        if self.capacity > 1:  # a reconnect: the limits were checked when it was laid out
+            self.check_trials(self.capacity)
         self.configure_awg()
         self.configure_scope()
+
+    # -- multiplexing: B inputs per waveform -----------------------------------
+    def read_awg_limits(self) -> tuple[int, int, int]:
+        """``WLISt:WAVeform:LMINimum?``, ``LMAXimum?``, ``GRANularity?`` (samples), kept."""
+        awg = self.awg
+        self.awg_length_limits = (
+            awg.min_waveform_length,
+            awg.max_waveform_length,
+            max(1, awg.waveform_granularity),
+        )
+        return self.awg_length_limits
+
+    def layout_for(self, segments: int, guard_nodes: int) -> Layout:
+        """The waveform layout for ``segments`` inputs ``guard_nodes`` apart."""
+        lmin, _, gran = self.awg_length_limits or (1, 0, 1)
+        return Layout.build(
+            self.n_nodes,
+            self.awg_spn,
+            self.scope_spn,
+            lead=self.settings.lead_samples,
+            preamble_level=self.settings.preamble_level,
+            min_length=lmin,
+            granularity=gran,
+            segments=segments,
+            guard_nodes=guard_nodes,
+        )
+
+    def record_length_for(self, layout: Layout) -> int:
+        """Scope samples per record: the waveform, the largest delay and the search margin."""
+        s = self.settings.scope
+        if s.record_length is not None and layout.segments == 1:
+            return s.record_length
+        span = s.max_delay_ns * 1e-9 * s.sample_rate_hz + layout.length * layout.ratio
+        n = int(math.ceil((span + 2 * self.settings.search_window + 100) / 1000) * 1000)
+        return max(n, s.record_length or 0)
+
+    def check_trials(
+        self, trials: int, guard_nodes: int | None = None, probe_scope: bool = True
+    ) -> Layout:
+        """Refuse ``trials`` inputs per round trip beyond a limit, before anything is played.
+
+        Limits: the recipe's ``backend.awg_osc.max_trials``; the AWG's longest
+        waveform (``WLISt:WAVeform:LMAXimum?``, read at open); the scope's
+        longest record (the record length needed is set and read back, and
+        the scope's error queue read; the AWG is not touched). Returns the
+        layout for ``trials`` segments.
+
+        Raises:
+            InputError: a limit is exceeded (the message names it).
+        """
+        s = self.settings
+        if trials > s.max_trials:
+            raise InputError(
+                f"awg-osc: {trials} trials per round trip exceed backend.awg_osc.max_trials "
+                f"{s.max_trials}; nothing was sent to the AWG output"
+            )
+        guard = self.guard_nodes if guard_nodes is None else guard_nodes
+        if self.awg_length_limits is None:
+            return self.layout_for(trials, guard)
+        _, lmax, _ = self.awg_length_limits
+        layout = self.layout_for(trials, guard)
+        if layout.length > lmax:
+            per = Layout.length_for(self.n_nodes, self.awg_spn, s.lead_samples, 2, guard)
+            per -= Layout.length_for(self.n_nodes, self.awg_spn, s.lead_samples, 1, guard)
+            most = max(0, (lmax - layout.length) // per + trials)
+            raise InputError(
+                f"awg-osc: {trials} trials need a waveform of {layout.length} samples; the AWG's "
+                f"WLISt:WAVeform:LMAXimum? is {lmax} (at most {most} trials); nothing was sent "
+                "to the AWG output"
+            )
+        if probe_scope and trials > 1 and self.scope is not None and self.scope.is_open:
+            self._check_record_length(self.record_length_for(layout), trials)
+        return layout
+
+    def _check_record_length(self, n: int, trials: int) -> None:
+        """Set a record of ``n`` points, read it back; refuse it (InputError) if not taken."""
+        scope = self.scope
+        try:
+            scope.record_length = n
+            got = scope.record_length
+            scope.check_errors(context=f"a record of {n} points")
+        except (ScpiError, ValueError) as exc:
+            raise InputError(
+                f"awg-osc: {trials} trials need a scope record of {n} points, which the "
+                f"DPO72304SX refuses ({exc}); nothing was sent to the AWG output"
+            ) from None
+        if got < n:
+            raise InputError(
+                f"awg-osc: {trials} trials need a scope record of {n} points; the DPO72304SX "
+                f"sets at most {got} (HORizontal:MODE:RECOrdlength?); nothing was sent to the "
+                "AWG output"
+            )
+
+    def ensure_capacity(self, trials: int) -> None:
+        """Lay the waveform out for ``trials`` inputs if it holds fewer (limits checked first).
+
+        A larger B needs the guard between segments: from ``segment_guard_ns``,
+        else measured once (:meth:`measure_step_response`) on the current
+        waveform. Then the AWG and the scope are configured again (output off
+        meanwhile).
+        """
+        if trials <= self.capacity:
+            return
+        self.check_trials(trials, guard_nodes=0)  # the lower bound, before anything is played
+        if self.capacity == 1 and self.guard_nodes == 0:
+            self.guard_nodes = self._guard_nodes()
+        self.check_trials(trials)
+        self.capacity = trials
+        self.configure_awg()
+        self.configure_scope()
+
+    def _guard_nodes(self) -> int:
+        s = self.settings
+        theta_ns = self.recipe.reservoir.node_interval_ns
+        if s.segment_guard_ns is not None:
+            return int(math.ceil(s.segment_guard_ns / theta_ns - 1e-9))
+        if self.step_response is None:
+            self.step_response = self.measure_step_response()
+        return self.step_response.guard_nodes
+
+    def measure_step_response(self, repeats: int | None = None) -> StepResponse:
+        """The detector's settling after full-scale steps, and the guard it needs.
+
+        Plays segment 0 as a square wave between u = +1 and u = -1 (full
+        transmission and none at quadrature), each level held for
+        :func:`step_half_period` nodes, ``settle_repeats`` times; averages the
+        normalised response after every edge (both directions) and takes the
+        node-state noise from the plateaus' last nodes. The settling time is
+        where a node's average of that response stays within
+        ``settle_noise_fraction`` x noise of its final level, scaled to a
+        full-scale (0 to 1) change: changing one trial's input then moves the
+        next segment's nodes by less than that much noise. The guard is that
+        time in whole node intervals.
+
+        Raises:
+            InstrumentError: no step seen, or no settling within ``max_settle_ns``.
+        """
+        s, lay = self.settings, self.layout
+        repeats = repeats or s.settle_repeats
+        theta_ns = self.recipe.reservoir.node_interval_ns
+        half = step_half_period(theta_ns, s.max_settle_ns)
+        level = min(1.0, self.samples_per_u)  # u = +-1: phase bias +- pi/4
+        periods = self.n_nodes // (2 * half)
+        nodes = np.zeros(self.n_nodes)
+        for k in range(2 * periods):
+            nodes[k * half : (k + 1) * half] = level if k % 2 == 0 else -level
+        data = np.repeat(nodes, self.awg_spn).astype(np.float32)
+        records = []
+        for _ in range(repeats):
+            record = self.play_and_capture(data)
+            start = self._locate(record)
+            seg0 = start + lay.data_offset
+            records.append(record[seg0 : seg0 + 2 * periods * half * self.scope_spn])
+        window = self.scope_spn - 2 * self.guard
+        result = analyse_steps(
+            np.stack(records),
+            half * self.scope_spn,
+            self.scope_spn,
+            window,
+            self.peak_volts,
+            s.settle_noise_fraction,
+        )
+        if result is None:
+            raise InstrumentError(
+                f"awg-osc: the detector's step response does not settle within "
+                f"backend.awg_osc.max_settle_ns {s.max_settle_ns:g} ns (or no step was seen); "
+                "check the wiring and the amplifier, or set backend.awg_osc.segment_guard_ns"
+            )
+        settle_samples, noise_v, step_v = result
+        settle_ns = settle_samples / s.scope.sample_rate_hz * 1e9
+        guard_nodes = int(math.ceil(settle_samples / self.scope_spn))
+        step = StepResponse(
+            settle_ns=settle_ns,
+            guard_nodes=guard_nodes,
+            node_noise=noise_v / self.peak_volts,
+            step_fraction=step_v / self.peak_volts,
+            edges=repeats * (2 * periods - 1),
+        )
+        log.info(
+            "awg-osc: step response settles in %.3f ns: guard %d nodes between segments", *step[:2]
+        )
+        return step
 
     def configure_awg(self) -> None:
         """Configure the AWG for triggered play of the step waveform (output on, running)."""
@@ -408,15 +640,9 @@ class AwgOscBackend(ReservoirBackend):
         ch.output_enabled = False
         awg.stop()
         awg.sample_rate_hz = s.awg.sample_rate_hz
-        self.layout = Layout.build(
-            self.n_nodes,
-            self.awg_spn,
-            self.scope_spn,
-            lead=s.lead_samples,
-            preamble_level=s.preamble_level,
-            min_length=awg.min_waveform_length,
-            granularity=max(1, awg.waveform_granularity),
-        )
+        if self.awg_length_limits is None:
+            self.read_awg_limits()
+        self.layout = self.layout_for(self.capacity, self.guard_nodes)
         name = s.awg.waveform
         if name in awg.waveform_names():
             awg.delete_waveform(name)  # stopped above, so this cannot stop a play
@@ -434,10 +660,7 @@ class AwgOscBackend(ReservoirBackend):
     def configure_scope(self) -> None:
         """Configure the scope for one triggered record of the signal channel."""
         s, scope, lay = self.settings.scope, self.scope, self.layout
-        n = s.record_length
-        if n is None:
-            span = s.max_delay_ns * 1e-9 * s.sample_rate_hz + lay.length * lay.ratio
-            n = int(math.ceil((span + 2 * self.settings.search_window + 100) / 1000) * 1000)
+        n = self.record_length_for(lay)
         self.record_length = n
         scope.horizontal_mode = "MANual"
         scope.sample_rate_hz = s.sample_rate_hz
@@ -511,7 +734,7 @@ class AwgOscBackend(ReservoirBackend):
                 if inst is not None:
                     inst.close()
 
-    def reset(self) -> None:
+    def reset(self, trials: Any = None) -> None:
         """Start of an episode: nothing to do (no feedback loop in the experiment)."""
 
     # -- one step ----------------------------------------------------------------
@@ -530,6 +753,17 @@ class AwgOscBackend(ReservoirBackend):
         np.clip(x, -1.0, 1.0, out=x)
         self._buf.reshape(self.n_nodes, self.awg_spn)[:] = x[:, None]
         return self._buf, over
+
+    def encode_batch(self, U: np.ndarray) -> tuple[np.ndarray, int]:
+        """Inputs ``(k, N)`` -> the data of segments 0..k-1 with zero guards, and clip count."""
+        x = np.asarray(U, dtype=np.float64) * self.samples_per_u
+        if x.ndim != 2 or x.shape[1] != self.n_nodes:
+            raise ValueError(f"U: expected shape (B, {self.n_nodes}), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("U: contains NaN or infinity")
+        over = int(np.count_nonzero(np.abs(x) > 1.0)) * self.awg_spn
+        np.clip(x, -1.0, 1.0, out=x)
+        return self.layout.batch_samples(np.repeat(x, self.awg_spn, axis=1)), over
 
     def play_and_capture(self, data: np.ndarray, t: dict[str, float] | None = None) -> np.ndarray:
         """Upload the data region, arm, trigger, wait and fetch one record (volts)."""
@@ -555,8 +789,8 @@ class AwgOscBackend(ReservoirBackend):
             t["fetch_ms"] = (t5 - t4) * 1e3
         return record
 
-    def nodes_from_record(self, record: np.ndarray) -> np.ndarray:
-        """Locate the preamble near the stored delay, average each node, normalise."""
+    def _locate(self, record: np.ndarray) -> int:
+        """Preamble start in ``record``, refined near the stored delay."""
         lay = self.layout
         start = refine_start(
             record,
@@ -566,10 +800,22 @@ class AwgOscBackend(ReservoirBackend):
             self.settings.search_window,
         )
         self.last_start = start
-        volts = extract_nodes(
-            record, start + lay.data_offset, self.n_nodes, self.scope_spn, self.guard
-        )
-        return (volts - self.dark_volts) * (1.0 / self.peak_volts)
+        return start
+
+    def nodes_from_record(self, record: np.ndarray, segments: int = 1) -> np.ndarray:
+        """Locate the preamble, average each node of ``segments`` segments, normalise.
+
+        Returns ``(N,)`` for one segment, else ``(segments, N)``.
+        """
+        lay = self.layout
+        start = self._locate(record)
+        out = np.empty((segments, self.n_nodes))
+        for i in range(segments):
+            out[i] = extract_nodes(
+                record, start + lay.segment_offset(i), self.n_nodes, self.scope_spn, self.guard
+            )
+        out = (out - self.dark_volts) * (1.0 / self.peak_volts)
+        return out[0] if segments == 1 else out
 
     def respond(self, u: np.ndarray) -> np.ndarray:
         """Node states for one input (retrying a step after a timeout or lost connection)."""
@@ -577,6 +823,43 @@ class AwgOscBackend(ReservoirBackend):
             raise InstrumentError("awg-osc: respond() before open()")
         t_start = time.perf_counter()
         data, clipped = self.encode(u)
+        return self._round_trip(data, clipped, 1, t_start)
+
+    def respond_batch(self, U: np.ndarray, active: Any = None) -> np.ndarray:
+        """Node states ``(B, N)`` for B inputs ``(B, N)`` in one round trip.
+
+        One waveform holds the preamble and the inputs of rows ``active``
+        (all rows if None; the others are not played and answer zeros) as
+        consecutive segments with guards between them: one upload of the
+        data region, one arm, one trigger, one capture, and each row's
+        nodes read from its segment. The first call with more rows than the
+        waveform holds lays it out again (:meth:`ensure_capacity`), after
+        checking the limits (:meth:`check_trials`).
+
+        Raises:
+            InputError: more rows than a limit allows (nothing is sent to the AWG output).
+        """
+        if not self._opened:
+            raise InstrumentError("awg-osc: respond_batch() before open()")
+        U = np.asarray(U, dtype=np.float64)
+        if U.ndim != 2 or U.shape[1] != self.n_nodes:
+            raise ValueError(f"U: expected shape (B, {self.n_nodes}), got {U.shape}")
+        rows = np.arange(U.shape[0]) if active is None else np.asarray(active, dtype=np.int64)
+        out = np.zeros(U.shape)
+        if rows.size == 0:
+            return out
+        self.ensure_capacity(int(rows.size))
+        t_start = time.perf_counter()
+        data, clipped = self.encode_batch(U[rows])
+        out[rows] = self._round_trip(data, clipped, int(rows.size), t_start).reshape(
+            rows.size, self.n_nodes
+        )
+        return out
+
+    def _round_trip(
+        self, data: np.ndarray, clipped: int, segments: int, t_start: float
+    ) -> np.ndarray:
+        """Play ``data`` (segments 0..k-1), capture, extract; retried after a lost link."""
         times: dict[str, float] = {}
         reconnect_failure: Exception | None = None
         for attempt in range(self.settings.retries + 1):
@@ -594,7 +877,7 @@ class AwgOscBackend(ReservoirBackend):
                 log.warning("awg-osc: %s; reconnecting (retry %d)", exc, attempt + 1)
                 reconnect_failure = self._reconnect()
         t_ex = time.perf_counter()
-        nodes = self.nodes_from_record(record)
+        nodes = self.nodes_from_record(record, segments)
         t_end = time.perf_counter()
         self.last_record = record
         times["extract_ms"] = (t_end - t_ex) * 1e3
@@ -686,5 +969,8 @@ class AwgOscBackend(ReservoirBackend):
             scope_samples_per_node=self.scope_spn,
             guard_samples=self.guard,
             waveform_length=self.layout.length if self.layout else None,
+            segments=self.capacity,
+            segment_guard_nodes=self.guard_nodes,
+            step_response=self.step_response._asdict() if self.step_response else None,
         )
         return d

@@ -18,6 +18,10 @@ The acquisition of one step:
    ``query_binary_values`` into a numpy array, checks its length against
    ``NR_Pt`` and scales it: ``volts = (code - YOFf) * YMUlt + YZEro``.
 
+``WFMOutpre`` describes the last acquired waveform, so after a setting that
+changes it (record length, data range, encoding, vertical scale) the cached
+scaling is read again once the next acquisition has completed.
+
 The scope reports errors through the standard event status register and its
 event queue: :meth:`DPO72304SX.check_errors` reads ``*ESR?`` and, when an
 error bit is set, ``ALLEv?`` for the messages.
@@ -145,6 +149,8 @@ class DPO72304SX(ScpiInstrument):
         super().__init__(resource, **kwargs)
         self.channels = {n: ScopeChannel(self, n) for n in (1, 2, 3, 4)}
         self._preamble: WaveformPreamble | None = None
+        #: A setting changed since the last completed acquisition (WFMOutpre lags it).
+        self._preamble_lags = False
         self._encoding = "SRIbinary"
 
     def channel(self, number: int) -> ScopeChannel:
@@ -322,6 +328,7 @@ class DPO72304SX(ScpiInstrument):
     def _after_set(self, name: str, value: Any) -> None:
         if name in _PREAMBLE_CONTROLS or name.endswith((".scale_v_per_div", ".offset_v")):
             self._preamble = None
+            self._preamble_lags = True
         if name == "data_encoding":
             self._encoding = value
 
@@ -388,6 +395,9 @@ class DPO72304SX(ScpiInstrument):
             raise InstrumentTimeout(
                 f"{exc} - the acquisition did not complete: no trigger seen on the marker channel?"
             ) from None
+        if self._preamble_lags:  # the scaling cached before this acquisition may be stale
+            self._preamble = None
+            self._preamble_lags = False
 
     # -- errors ------------------------------------------------------------------
     def check_errors(self, context: str = "") -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -25,6 +25,12 @@ BARKER13 = np.array([1, 1, 1, 1, 1, -1, -1, 1, 1, -1, 1, -1, 1], dtype=np.float6
 class Layout:
     """Where everything sits in the AWG waveform and the scope record.
 
+    Time-multiplexed inputs: ``segments`` inputs of N nodes each follow the
+    preamble, one after another, ``guard_nodes`` node intervals of zero
+    apart (so the detector settles between them)::
+
+        | lead | preamble | seg 0 | guard | seg 1 | ... | seg B-1 | tail |
+
     Attributes:
         n_nodes: N.
         awg_spn: AWG samples per node interval (10 at 25 GS/s).
@@ -33,6 +39,8 @@ class Layout:
         marker_edge: AWG sample where marker 1 rises.
         length: total AWG samples (padded to the AWG's granularity).
         preamble_level: chip amplitude, AWG units.
+        segments: input segments B the waveform holds.
+        guard_nodes: node intervals of zero between consecutive segments.
     """
 
     n_nodes: int
@@ -42,6 +50,8 @@ class Layout:
     marker_edge: int
     length: int
     preamble_level: float
+    segments: int = 1
+    guard_nodes: int = 0
 
     @classmethod
     def build(
@@ -53,12 +63,32 @@ class Layout:
         preamble_level: float = 0.35,
         min_length: int = 1,
         granularity: int = 1,
+        segments: int = 1,
+        guard_nodes: int = 0,
     ) -> Layout:
-        """Lay out lead, preamble, data and tail; pad to ``min_length`` and ``granularity``."""
-        body = lead + (len(BARKER13) + n_nodes) * awg_spn + lead
-        length = max(body, min_length)
+        """Lay out lead, preamble, B segments and tail; pad to ``min_length``, ``granularity``."""
+        if segments < 1 or guard_nodes < 0:
+            raise ValueError(f"segments {segments} must be >= 1 and guard_nodes {guard_nodes} >= 0")
+        length = cls.length_for(n_nodes, awg_spn, lead, segments, guard_nodes)
+        length = max(length, min_length)
         length = int(math.ceil(length / granularity) * granularity)
-        return cls(n_nodes, awg_spn, scope_spn, lead, lead // 2, length, preamble_level)
+        return cls(
+            n_nodes,
+            awg_spn,
+            scope_spn,
+            lead,
+            lead // 2,
+            length,
+            preamble_level,
+            segments,
+            guard_nodes,
+        )
+
+    @staticmethod
+    def length_for(n_nodes: int, awg_spn: int, lead: int, segments: int, guard_nodes: int) -> int:
+        """AWG samples of lead, preamble, ``segments`` segments with their guards, and tail."""
+        nodes = len(BARKER13) + segments * n_nodes + (segments - 1) * guard_nodes
+        return lead + nodes * awg_spn + lead
 
     @property
     def preamble_len(self) -> int:
@@ -72,8 +102,29 @@ class Layout:
 
     @property
     def data_len(self) -> int:
-        """AWG samples of the N nodes."""
+        """AWG samples of the N nodes of one segment."""
         return self.n_nodes * self.awg_spn
+
+    @property
+    def stride(self) -> int:
+        """AWG samples from one segment's first node to the next one's."""
+        return (self.n_nodes + self.guard_nodes) * self.awg_spn
+
+    def batch_len(self, k: int) -> int:
+        """AWG samples from segment 0's start to segment ``k - 1``'s end (guards included)."""
+        return (k - 1) * self.stride + self.data_len
+
+    def segment_offset(self, i: int) -> int:
+        """Scope samples from the preamble's start to node 0 of segment ``i``."""
+        return self.data_offset + int(round(i * self.stride * self.ratio))
+
+    def batch_samples(self, segments: np.ndarray) -> np.ndarray:
+        """Segments ``(k, data_len)`` in AWG units laid out with zero guards (float32)."""
+        seg = np.asarray(segments, dtype=np.float32)
+        k = seg.shape[0]
+        out = np.zeros((k, self.stride), dtype=np.float32)
+        out[:, : self.data_len] = seg
+        return out.reshape(-1)[: self.batch_len(k)]
 
     @property
     def ratio(self) -> float:
@@ -89,7 +140,7 @@ class Layout:
     def markers(self) -> np.ndarray:
         """Marker bytes: marker 1 low, rising at ``marker_edge``, high until the tail."""
         m1 = np.zeros(self.length, dtype=bool)
-        m1[self.marker_edge : self.data_start + self.data_len] = True
+        m1[self.marker_edge : self.data_start + self.batch_len(self.segments)] = True
         return marker_bytes(m1)
 
     def preamble_template(self, transfer: Any | None = None) -> np.ndarray:
@@ -166,6 +217,106 @@ def extract_nodes(record: np.ndarray, start: int, n_nodes: int, spn: int, guard:
         )
     block = record[start:stop].reshape(n_nodes, spn)
     return block[:, guard : spn - guard].mean(axis=1)
+
+
+def settle_time(
+    response: np.ndarray,
+    final: float,
+    tolerance: float,
+    window: int,
+) -> int | None:
+    """Samples after a step until ``response`` has settled within ``tolerance`` of ``final``.
+
+    ``response`` starts at the step; it is smoothed with a running mean of
+    ``window`` samples (one node's average, as node extraction sees it). The
+    settled point is the first window start from which the smoothed response
+    stays within ``tolerance`` for two windows, provided nothing later
+    leaves twice the tolerance (a ringing or slowly creeping tail is not
+    settled; a lone noise excursion does not postpone it). None when it does
+    not settle so within ``response``.
+    """
+    r = np.asarray(response, dtype=np.float64)
+    hold = 2 * window
+    if r.size < window + hold:
+        return None
+    dev = np.abs(np.convolve(r - final, np.ones(window) / window, mode="valid"))
+    inside = dev <= tolerance
+    run = np.convolve(inside.astype(np.int64), np.ones(hold, dtype=np.int64), mode="valid")
+    starts = np.flatnonzero(run == hold)
+    if starts.size == 0:
+        return None
+    k = int(starts[0])
+    if dev[k:].max() > 2 * tolerance:
+        return None
+    return k
+
+
+class StepResponse(NamedTuple):
+    """The detector's measured settling after a full-scale step (``measure_step_response``).
+
+    Attributes:
+        settle_ns: time after an edge until a node's average is settled, ns.
+        guard_nodes: node intervals of zero that time needs between segments.
+        node_noise: rms noise of one node state (fraction of peak transmission).
+        step_fraction: mean step height measured (fraction of peak transmission).
+        edges: edges averaged.
+    """
+
+    settle_ns: float
+    guard_nodes: int
+    node_noise: float
+    step_fraction: float
+    edges: int
+
+
+def analyse_steps(
+    records: np.ndarray,
+    half: int,
+    spn: int,
+    window: int,
+    full_scale_v: float,
+    noise_fraction: float,
+    plateau_nodes: int = 4,
+) -> tuple[int, float, float] | None:
+    """Settling of a square wave's edges: (settle samples, node noise V, step V), or None.
+
+    ``records`` ``(R, 2 P half)`` are R aligned captures of P periods, each
+    level held ``half`` scope samples. Each level's plateau is the mean of
+    its last ``plateau_nodes`` nodes; the node noise is the rms spread of
+    those nodes' means (``window`` central samples) across the captures.
+    The response after every edge is normalised to its step (1 at the edge,
+    0 when settled) and averaged over edges and captures; it is settled
+    (:func:`settle_time`) where it stays within ``noise_fraction`` x noise /
+    ``full_scale_v``, so that a full-scale step leaks less than that much
+    noise. None when no step is seen or it does not settle before the
+    plateau.
+    """
+    r = np.asarray(records, dtype=np.float64)
+    n_rec, length = r.shape
+    levels = length // half
+    if n_rec < 2 or levels < 2:
+        raise ValueError("analyse_steps: need >= 2 captures of >= 2 levels")
+    blocks = r[:, : levels * half].reshape(n_rec, levels, half)
+    edge = (spn - window) // 2
+    tail = blocks[:, :, half - plateau_nodes * spn :].reshape(n_rec, levels, plateau_nodes, spn)
+    node_means = tail[..., edge : edge + window].mean(axis=-1)  # (R, levels, plateau)
+    noise_v = float(
+        np.sqrt(
+            np.sum((node_means - node_means.mean(axis=0)) ** 2)
+            / ((n_rec - 1) * levels * plateau_nodes)
+        )
+    )
+    plateau = node_means.mean(axis=(0, 2))  # (levels,)
+    steps = plateau[:-1] - plateau[1:]
+    if np.min(np.abs(steps)) < 0.2 * full_scale_v:
+        return None
+    after = blocks.mean(axis=0)[1:]  # (levels - 1, half): the response after each edge
+    e = ((after - plateau[1:, None]) / steps[:, None]).mean(axis=0)
+    tolerance = noise_fraction * noise_v / full_scale_v
+    settled = settle_time(e[: half - plateau_nodes * spn], 0.0, tolerance, window)
+    if settled is None:
+        return None
+    return settled, noise_v, float(np.mean(np.abs(steps)))
 
 
 def guard_samples(guard_fraction: float, spn: int) -> int:
