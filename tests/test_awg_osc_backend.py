@@ -96,14 +96,15 @@ def test_configure_step_shutdown_sequence(emu):
     backend.open()
     awg_log = list(emu.awg.command_log)
     n = backend.layout.length
-    assert awg_log[:20] == [
+    assert awg_log[:21] == [
         "*IDN?",
         "*CLS",
+        "WLISt:WAVeform:LMINimum?",
+        "WLISt:WAVeform:LMAXimum?",
+        "WLISt:WAVeform:GRANularity?",
         "OUTPut1:STATe OFF",
         "AWGControl:STOP",
         "CLOCk:SRATe 25000000000",
-        "WLISt:WAVeform:LMINimum?",
-        "WLISt:WAVeform:GRANularity?",
         "WLISt:LIST?",
         f'WLISt:WAVeform:NEW "labrl_u",{n}',
         f'WLISt:WAVeform:DATA "labrl_u",0,{n},#<{n} float32>',
