@@ -8,7 +8,15 @@ Figures (medians over steps after a warm-up, docs/benchmarks.md):
   excludes the time spent waiting for the instruments' replies (sleeping in
   ``select``), which is the instruments' own;
 - ``awg_osc.upload_ms``, ``awg_osc.trigger_capture_ms`` (arm + trigger +
-  ``*OPC?``), ``awg_osc.fetch_ms``, ``awg_osc.extract_ms``: the wall-time split.
+  ``*OPC?``), ``awg_osc.fetch_ms``, ``awg_osc.extract_ms``: the wall-time split;
+- ``awg_osc.per_trial_ms.B1``, ``.B16``, ``.B64``: one ``respond_batch`` of B
+  trials multiplexed in one waveform and one capture, wall time / B (each
+  step of a fresh backend whose waveform holds B segments), and
+  ``awg_osc.per_trial_ratio.B16``, ``.B64``: its median over B1's.
+
+The emulator runs with the timing profile ``LABRL_TIMING`` names (``none``,
+``lan`` or ``paper``, :mod:`sim_backend.emulator.timing`; ``labrl bench
+--timing`` sets it).
 
 With ``LABRL_AWG_RESOURCE`` and ``LABRL_SCOPE_RESOURCE`` set, the step runs
 against those instruments (a real lab); otherwise against the emulator of
@@ -28,22 +36,24 @@ import numpy as np
 
 from labrl.bench import Figure, figure
 
+#: Trials per round trip of the per-trial figures.
+BATCHES = (1, 16, 64)
+
 
 @contextlib.contextmanager
-def _instruments() -> Iterator[tuple[str, str]]:
+def _instruments(timing: str = "none") -> Iterator[tuple[str, str]]:
     """The AWG's and the scope's VISA resources: the lab's if given, else an emulator's."""
     awg, scope = os.environ.get("LABRL_AWG_RESOURCE"), os.environ.get("LABRL_SCOPE_RESOURCE")
     if awg and scope:
         yield awg, scope
         return
-    from sim_backend.emulator import running_emulator
+    from sim_backend.emulator import EmulatorConfig, running_emulator
 
-    with running_emulator() as handle:
+    with running_emulator(EmulatorConfig(timing=timing)) as handle:
         yield handle.awg_resource, handle.scope_resource
 
 
-def step_timings(awg: str, scope: str, steps: int, warmup: int = 10) -> dict[str, list[float]]:
-    """Per-step timings (ms) of ``steps`` ``respond()`` calls on a fresh awg-osc backend."""
+def _backend(awg: str, scope: str, rng: np.random.Generator, timeout_s: float = 2.0):
     from drivers.awg_osc import AwgOscBackend
     from labrl.recipe import validate_recipe
 
@@ -52,13 +62,43 @@ def step_timings(awg: str, scope: str, steps: int, warmup: int = 10) -> dict[str
             "name": "bench-awg-osc",
             "backend": {
                 "kind": "awg-osc",
-                "awg_osc": {"awg": {"resource": awg}, "scope": {"resource": scope}},
+                "awg_osc": {
+                    "awg": {"resource": awg, "timeout_s": timeout_s},
+                    "scope": {"resource": scope, "timeout_s": timeout_s},
+                },
             },
         },
         "<bench>",
     )
-    rng = np.random.default_rng(0)
     backend = AwgOscBackend.from_recipe(recipe, rng)
+    backend.warn_nominal = False
+    return backend
+
+
+def per_trial_timings(
+    awg: str, scope: str, trials: int, steps: int, warmup: int = 2
+) -> list[float]:
+    """Wall time per trial (ms) of ``steps`` round trips of ``trials`` multiplexed inputs."""
+    rng = np.random.default_rng(0)
+    backend = _backend(awg, scope, rng, timeout_s=10.0)
+    out = []
+    with backend:
+        U = rng.uniform(-1, 1, (steps + warmup, trials, backend.n_nodes))
+        for i in range(steps + warmup):
+            t0 = time.perf_counter()
+            if trials == 1:
+                backend.respond(U[i, 0])
+            else:
+                backend.respond_batch(U[i])
+            if i >= warmup:
+                out.append((time.perf_counter() - t0) * 1e3 / trials)
+    return out
+
+
+def step_timings(awg: str, scope: str, steps: int, warmup: int = 10) -> dict[str, list[float]]:
+    """Per-step timings (ms) of ``steps`` ``respond()`` calls on a fresh awg-osc backend."""
+    rng = np.random.default_rng(0)
+    backend = _backend(awg, scope, rng)
     out: dict[str, list[float]] = {
         k: [] for k in ("step", "driver", "upload", "trigger_capture", "fetch", "extract")
     }
@@ -84,9 +124,19 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     """awg-osc step figures (see the module docstring); {} for another backend."""
     if backend not in (None, "awg-osc"):
         return {}
-    with _instruments() as resources:
-        t = step_timings(*resources, steps=30 if quick else 300)
-    return {
+    timing = os.environ.get("LABRL_TIMING", "none")
+    slow = timing != "none"
+    with _instruments(timing) as resources:
+        t = step_timings(*resources, steps=(5 if slow else 30) if quick else (30 if slow else 300))
+        per_trial = {
+            b: per_trial_timings(*resources, trials=b, steps=(3 if quick else 10)) for b in BATCHES
+        }
+    figs = {f"awg_osc.per_trial_ms.B{b}": figure(v, "ms") for b, v in per_trial.items()}
+    base = figs["awg_osc.per_trial_ms.B1"]["median"]
+    for b in BATCHES[1:]:
+        r = figs[f"awg_osc.per_trial_ms.B{b}"]["median"] / base
+        figs[f"awg_osc.per_trial_ratio.B{b}"] = {"median": r, "min": r, "max": r, "unit": "ratio"}
+    return figs | {
         "awg_osc.step_ms": figure(t["step"], "ms"),
         "awg_osc.driver_ms": figure(t["driver"], "ms"),
         "awg_osc.upload_ms": figure(t["upload"], "ms"),
