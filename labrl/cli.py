@@ -280,11 +280,30 @@ def bench(
     backend: Annotated[str | None, typer.Option(help="only this backend's figures")] = None,
     json_: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     quick: Annotated[bool, typer.Option(help="fewer repeats (a smoke run)")] = False,
+    timing: Annotated[
+        str,
+        typer.Option(
+            help="instrument timing of the emulator the awg-osc figures use: none, lan or paper "
+            "(docs/instrument_timing.md)"
+        ),
+    ] = "none",
 ) -> None:
     """Time the hot paths on this machine (medians over repeats after a warm-up)."""
+    import os
+
     from labrl.bench import collect
 
-    results = collect(backend, quick)
+    if timing not in ("none", "lan", "paper"):
+        raise fail(InputError(f"--timing {timing!r}: expected none, lan or paper"))
+    previous = os.environ.get("LABRL_TIMING")
+    os.environ["LABRL_TIMING"] = timing  # read by the awg-osc figures (benchmarks.awg_osc)
+    try:
+        results = collect(backend, quick)
+    finally:
+        if previous is None:
+            os.environ.pop("LABRL_TIMING", None)
+        else:
+            os.environ["LABRL_TIMING"] = previous
     if json_:
         sys.stdout.write(json.dumps(results, indent=2) + "\n")
         return
