@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_backend.optics import OpticalChain, zoh_lowpass_at
+from sim_backend.optics import OpticalChain, first_order_lowpass, zoh_lowpass_at
 
 
 @dataclass(frozen=True)
@@ -115,6 +115,54 @@ class OpticalBench:
             idle,
             periodic=play.periodic,
         )
+
+    def detector_volts_uniform(self, play: Play, t0_s: float, dt_s: float, n: int) -> np.ndarray:
+        """:meth:`detector_volts` at ``t0_s + k dt_s``, k < n: the same values, computed faster.
+
+        When the AWG's sample period is a whole number R of ``dt_s`` (2 for
+        25 GS/s into 50 GS/s), every R-th scope sample has the same offset
+        within its AWG sample, so each of the R phases is one slice of the
+        filter's states times one exponential (no per-sample index or exp).
+        Otherwise, or for a periodic play, it is :meth:`detector_volts`.
+        """
+        step = 1.0 / play.sample_rate_hz
+        ratio = step / dt_s
+        r = int(round(ratio))
+        if play.periodic or r < 1 or abs(ratio - r) > 1e-9:
+            return self.detector_volts(play, t0_s + np.arange(n) * dt_s)
+        levels = self.chain.detector_levels(play.volts)
+        idle = float(self.chain.detector_levels(np.asarray(play.idle_volts)))
+        bw = self.chain.detector_bandwidth_hz
+        tau = 1.0 / (2 * np.pi * bw)
+        ends = first_order_lowpass(levels, step, bw, initial=idle)
+        starts = np.concatenate([[idle], ends[:-1]])
+        n_awg = levels.shape[0]
+        out = np.full(n, idle)
+        for phase in range(min(r, n)):
+            view = out[phase::r]
+            m = view.shape[0]
+            t_first = t0_s + phase * dt_s
+            u0 = t_first / step
+            k0 = int(np.floor(u0))
+            decay = float(np.exp(-((u0 - k0) * step) / tau))
+            lo, hi = max(0, -k0), min(m, n_awg - k0)  # view indices inside the play
+            if hi > lo:
+                ks = slice(k0 + lo, k0 + hi)
+                view[lo:hi] = levels[ks] + (starts[ks] - levels[ks]) * decay
+            if hi < m:  # after the play: the output relaxes to idle
+                first_after = max(hi, lo, 0)
+                t_after = t_first + np.arange(first_after, m) * step - n_awg * step
+                view[first_after:] = idle + (ends[-1] - idle) * np.exp(-t_after / tau)
+        return out
+
+    def channel_volts_uniform(
+        self, play: Play, channel: int, t0_s: float, dt_s: float, n: int
+    ) -> np.ndarray:
+        """:meth:`channel_volts` at ``t0_s + k dt_s``, k < n (the scope's sample instants)."""
+        source = self._source(channel)
+        if source == 1:
+            return self.detector_volts_uniform(play, t0_s - self.cable_delay_s, dt_s, n)
+        return self.channel_volts(play, channel, t0_s + np.arange(n) * dt_s)
 
     def marker_volts(self, play: Play, times_s: np.ndarray) -> np.ndarray:
         """Marker 1 output at ``times_s``, V (ideal edges)."""

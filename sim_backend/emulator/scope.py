@@ -279,16 +279,22 @@ class ScopeInstrument(ScpiInstrument):
         if hit is not None:
             return hit
         v = record.vertical[channel]
-        t_rel = record.xzero_s + np.arange(record.length) / record.sample_rate_hz
+        dt = 1.0 / record.sample_rate_hz
         sigma = self.optical_bench.noise_volts(channel)
         acc = None
         for ev in record.events:
-            volts = self.optical_bench.channel_volts(ev.play, channel, ev.t_trigger_s + t_rel)
+            volts = self.optical_bench.channel_volts_uniform(
+                ev.play, channel, ev.t_trigger_s + record.xzero_s, dt, record.length
+            )
             if sigma > 0:
                 rng = np.random.default_rng([ev.seed, channel])
-                volts = volts + rng.normal(0.0, sigma, size=volts.shape)
-            div = (volts - v.offset_v) / v.scale_v + v.position_div
-            c = np.clip(np.rint(div * CODES_PER_DIV), -128, 127)
+                noise = rng.standard_normal(volts.shape, dtype=np.float32)
+                volts += sigma * noise
+            # codes = rint(((volts - offset) / scale + position) * codes per division)
+            gain = CODES_PER_DIV / v.scale_v
+            volts *= gain
+            volts += (v.position_div - v.offset_v / v.scale_v) * CODES_PER_DIV
+            c = np.clip(np.rint(volts, out=volts), -128, 127, out=volts)
             acc = c if acc is None else acc + c
         out = acc / len(record.events) if record.average else acc.astype(np.int16)
         record.cache[channel] = out
