@@ -365,7 +365,15 @@ def test_bench_figures_against_the_in_process_emulator(monkeypatch):
         "awg_osc.trigger_capture_ms",
         "awg_osc.fetch_ms",
         "awg_osc.extract_ms",
+        "awg_osc.per_trial_ms.B1",
+        "awg_osc.per_trial_ms.B16",
+        "awg_osc.per_trial_ms.B64",
+        "awg_osc.per_trial_ratio.B16",
+        "awg_osc.per_trial_ratio.B64",
     }
+    # many trials per round trip cost less per trial than one
+    assert figs["awg_osc.per_trial_ratio.B64"]["median"] < 1
+    assert figs["awg_osc.per_trial_ms.B64"]["unit"] == "ms"
     step, driver = figs["awg_osc.step_ms"], figs["awg_osc.driver_ms"]
     assert step["unit"] == "ms" and 0 < driver["median"] < step["median"]
     assert step["min"] <= step["median"] <= step["max"]
