@@ -75,6 +75,15 @@ class ReservoirBackend(abc.ABC):
         return cls(recipe, recipe.backend_settings(cls.name), rng)
 
     # -- lifecycle -------------------------------------------------------
+    def resources(self) -> list[str]:
+        """The instruments this backend drives, as VISA resource strings (none by default).
+
+        The run lifecycle locks each one (``labrl.locks.resource_lock``) before
+        :meth:`open`, so a second run on the same instrument is refused before
+        anything is sent. Known from the settings alone: called before ``open``.
+        """
+        return []
+
     def open(self) -> None:  # noqa: B027 - optional hook
         """Connect or allocate. Idempotent."""
 
