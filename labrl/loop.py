@@ -185,7 +185,7 @@ def save_resume_state(
     backend_state: dict[str, Any],
     encoder: InputEncoder,
 ) -> None:
-    """Everything ``--resume`` needs, written atomically (state/latest.pkl)."""
+    """Everything ``--resume`` needs, written atomically (state/latest.npz)."""
     run_dir.save_state(
         {
             "episode": episodes_done,
@@ -260,7 +260,13 @@ def train(
             if (episode + 1) % run.checkpoint_every == 0 or episode + 1 == run.episodes:
                 run_dir.save_checkpoint(episode + 1, agent.weights)
             now = time.monotonic()
-            if now - last_save >= run.state_interval_s or episode + 1 == run.episodes:
+            # the first episode of every attempt saves too: a run stopped early (a full
+            # disk, a kill) is resumable whatever run.state_interval_s says
+            if (
+                episode == first
+                or now - last_save >= run.state_interval_s
+                or episode + 1 == run.episodes
+            ):
                 save_resume_state(
                     run_dir, episode + 1, total_steps, agent, memory, backend.get_state(), encoder
                 )
