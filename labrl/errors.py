@@ -49,3 +49,11 @@ class InstrumentError(Error):
 
 class DivergenceError(Error):
     """The readout weights became NaN or infinite (exit 1)."""
+
+
+class StorageError(Error):
+    """A run-directory file that could not be written: a full disk, a lost mount (exit 1)."""
+
+
+class LockedError(Error):
+    """A run directory or instrument owned by another process; nothing was done (exit 1)."""

@@ -20,6 +20,15 @@ def test_moving_average_and_solved_at():
     assert solved_at(r, None) is None
 
 
+def test_moving_average_element_k_averages_returns_k_to_k_plus_window_minus_1():
+    r = np.arange(10, dtype=np.float64) ** 2
+    ma = moving_average(r, window=4)
+    assert ma.size == 7
+    for k in range(ma.size):
+        assert ma[k] == pytest.approx(r[k : k + 4].mean())
+    assert moving_average(r, window=11).size == 0
+
+
 def test_create_unique_and_open(tmp_path):
     a = RunDirectory.create(tmp_path, "x")
     b = RunDirectory.create(tmp_path, "x")
@@ -58,7 +67,33 @@ def test_state_is_replaced_atomically(tmp_path):
     d.save_state({"episode": 2, "w": np.ones(3)})
     s = d.load_state()
     assert s["episode"] == 2 and s["w"].tolist() == [1, 1, 1]
-    assert [p.name for p in (d.path / "state").iterdir()] == ["latest.pkl"]
+    assert [p.name for p in (d.path / "state").iterdir()] == ["latest.npz"]
+
+
+def test_recipe_is_rewritten_only_when_it_changes(tmp_path):
+    d = RunDirectory.create(tmp_path, "x")
+    assert d.write_recipe("name: x\n") is True
+    before = d.recipe_path.stat()
+    assert d.write_recipe("name: x\n") is False
+    assert d.recipe_path.stat().st_ino == before.st_ino
+    assert d.write_recipe("name: y\n") is True and d.recipe_path.read_text() == "name: y\n"
+    assert not list(d.path.glob("*.tmp"))
+
+
+def test_owning_a_run_is_reentrant_and_clears_leftovers(tmp_path):
+    from labrl.errors import LockedError
+    from labrl.locks import run_lock
+
+    d = RunDirectory.create(tmp_path, "x")
+    (d.path / "state" / "latest.npz.tmp").write_bytes(b"half")
+    (d.path / "rewards.tmp.png").write_bytes(b"half")
+    with d.owned():
+        assert not list(d.path.rglob("*.tmp*"))
+        with d.owned():
+            pytest.raises(LockedError, run_lock(d.path).acquire)
+        pytest.raises(LockedError, run_lock(d.path).acquire)  # still held by the outer
+    with run_lock(d.path):
+        pass
 
 
 def test_trailing_mean_for_plots():
