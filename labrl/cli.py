@@ -1,9 +1,11 @@
 """The ``labrl`` command line (DESIGN.md, "Command line").
 
-Exit codes: 0 done, 1 runtime failure (instrument lost, diverged), 2 bad
-input (recipe, arguments), 130 interrupted (Ctrl-C or SIGTERM). Commands of
-other packages (``emulate``, ``calibrate``) come in through the entry-point
-group ``labrl.commands``: each entry is ``register(app: typer.Typer)``.
+Exit codes: 0 done, 1 runtime failure (instrument lost, diverged, a full
+disk, a run or instrument owned by another process), 2 bad input (recipe,
+arguments), 130 interrupted (Ctrl-C or SIGTERM). Every error is one plain
+line on stderr, ``labrl: error: ...`` (no markup: brackets are kept).
+Commands of other packages (``emulate``, ``calibrate``) come in through the
+entry-point group ``labrl.commands``: each entry is ``register(app: typer.Typer)``.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from typing import Annotated, Any, TypeVar
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.text import Text
 
 from labrl.backend import ReservoirBackend
 from labrl.errors import Error, InputError
-from labrl.lifecycle import run_with_cleanup
+from labrl.lifecycle import Outcome, finish_run, run_with_cleanup
 from labrl.recipe import Recipe, load_recipe
+from labrl.runs import RunDirectory
 
 COMMAND_GROUP = "labrl.commands"
 
@@ -40,9 +44,17 @@ console = Console()
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def say(console: Console, text: str, prefix: str = "") -> None:
+    """Print ``prefix`` (bold red) and ``text`` as one plain line: no markup, no emoji codes,
+    so ``pip install 'labrl[sweep]'`` keeps its ``[sweep]``."""
+    line = Text(prefix, style="bold red") if prefix else Text()
+    line.append(" ".join(str(text).splitlines()))
+    console.print(line, highlight=False, soft_wrap=True)
+
+
 def fail(exc: Error) -> typer.Exit:
     """Print ``exc`` as one line on stderr and return the Exit to raise."""
-    err_console.print(f"[bold red]labrl: error:[/] {exc}", highlight=False, soft_wrap=True)
+    say(err_console, str(exc), "labrl: error: ")
     return typer.Exit(exc.exit_code)
 
 
@@ -56,7 +68,7 @@ def reports_errors(fn: F) -> F:
         except Error as exc:
             raise fail(exc) from None
         except KeyboardInterrupt:
-            err_console.print("labrl: interrupted")
+            say(err_console, "interrupted", "labrl: ")
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
@@ -115,24 +127,33 @@ def execute(
     **kw: Any,
 ) -> int:
     """:func:`labrl.lifecycle.run_with_cleanup` with a progress display, then report the
-    message and the summary; returns the exit code."""
+    message (one line on stderr) and the summary; returns the exit code."""
     progress = EpisodeProgress(total or recipe.run.episodes, done, quiet)
     outcome = run_with_cleanup(recipe, out, body, progress=progress, **kw)
+    report(outcome, quiet)
+    return outcome.code
+
+
+def report(outcome: Outcome, quiet: bool) -> None:
+    """The outcome's message as one line on stderr (``labrl: error: ...`` unless interrupted),
+    then the summary line on stdout (unless ``quiet`` and failed)."""
     run_dir = outcome.run_dir
     if outcome.message:
-        where = f" ({run_dir.path})" if run_dir is not None else ""
-        err_console.print(
-            f"[bold red]labrl:[/] {outcome.message}{where}", highlight=False, soft_wrap=True
-        )
+        where = ""
+        if run_dir is not None and str(run_dir.path) not in outcome.message:
+            where = f" ({run_dir.path})"
+        interrupted = outcome.status == "interrupted" and outcome.code == 130
+        prefix = "labrl: " if interrupted else "labrl: error: "
+        say(err_console, f"{outcome.message}{where}", prefix)
     if outcome.summary is not None and (not quiet or outcome.code == 0):
-        summary = outcome.summary
-        console.print(
-            f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
-            f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}",
-            highlight=False,
-            soft_wrap=True,
-        )
-    return outcome.code
+        say(console, summary_line(run_dir, outcome.summary))
+
+
+def summary_line(run_dir: Any, summary: dict[str, Any]) -> str:
+    return (
+        f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
+        f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}"
+    )
 
 
 # -- commands -------------------------------------------------------------------
@@ -178,36 +199,63 @@ def run(
     quiet: QuietOpt = False,
 ) -> None:
     """Train the readout online (Algorithm 1) and record the run."""
-    from labrl.loop import train
-    from labrl.runs import RunDirectory
-
-    if resume is not None:
-        if recipe is not None or seed is not None or backend is not None:
-            raise InputError(
-                "--resume takes the recipe of the run; give no RECIPE, --seed or --backend"
-            )
-        run_dir = RunDirectory.open(resume)
-        bad = [s for s in (set_ or []) if not s.split("=")[0].startswith("backend.")]
-        if bad:
-            raise InputError(
-                f"--resume: only backend.* keys may change (e.g. addresses), not {bad[0]}"
-            )
-        rec = load_recipe(run_dir.recipe_path, _overrides(set_, None, episodes, None))
-        state = run_dir.load_state()
-        done = 0 if state is None else int(state["episode"])
-        if done >= rec.run.episodes:
-            console.print(f"{run_dir.path}: already has {done} episodes; nothing to do")
-            raise typer.Exit(0)
-        run_dir.write_recipe(rec.to_yaml())
-    else:
+    if resume is None:
         rec = load_recipe(recipe, _overrides(set_, backend, episodes, seed))
-        run_dir, done = None, 0
+        raise typer.Exit(execute(rec, out, quiet, _train_body(rec, False)))
+    if recipe is not None or seed is not None or backend is not None:
+        raise InputError(
+            "--resume takes the recipe of the run; give no RECIPE, --seed or --backend"
+        )
+    raise typer.Exit(_resume(resume, set_, episodes, quiet))
+
+
+def _train_body(rec: Recipe, resume: bool) -> Callable[..., dict]:
+    from labrl.loop import train
 
     def body(be: ReservoirBackend, rd: RunDirectory, progress: EpisodeProgress) -> dict:
-        return train(rec, be, rd, on_episode=progress, resume=resume is not None)
+        return train(rec, be, rd, on_episode=progress, resume=resume)
 
-    code = execute(rec, out, quiet, body, run_dir=run_dir, done=done)
-    raise typer.Exit(code)
+    return body
+
+
+def _resume(path: Path, set_: list[str] | None, episodes: int | None, quiet: bool) -> int:
+    """``labrl run --resume PATH``: continue the run on its backend, as its owner.
+
+    Only ``backend.*`` keys (not ``backend.kind``) and ``--episodes`` may
+    change; recipe.yaml is rewritten only if one of them does. A run whose
+    state already has every episode gets its missing summary.json and
+    rewards.png (a kill after the last state save); otherwise nothing to do.
+    """
+    run_dir = RunDirectory.open(path)
+    bad = [s for s in (set_ or []) if not s.split("=")[0].startswith("backend.")]
+    if bad:
+        raise InputError(f"--resume: only backend.* keys may change (e.g. addresses), not {bad[0]}")
+    started = load_recipe(run_dir.recipe_path)
+    rec = load_recipe(run_dir.recipe_path, _overrides(set_, None, episodes, None))
+    if rec.backend.kind != started.backend.kind:
+        raise InputError(
+            f"--resume: the run continues on the backend it started on ({started.backend.kind}), "
+            f"not {rec.backend.kind}; start a new run for that"
+        )
+    with run_dir.owned():  # a second owner is refused here, before anything is read or written
+        state = run_dir.load_state()
+        done = 0 if state is None else int(state["episode"])
+        del state
+        if done >= rec.run.episodes:
+            summary = run_dir.read_summary()
+            if (
+                summary.get("status") == "completed"
+                and summary.get("episodes") == done
+                and run_dir.plot_path.is_file()
+            ):
+                say(console, f"{run_dir.path}: already has {done} episodes; nothing to do")
+                return 0
+            run_dir.truncate_episodes(done)
+            summary = finish_run(run_dir, rec, "completed")
+            say(console, summary_line(run_dir, summary))
+            return 0
+        run_dir.write_recipe(rec.to_yaml())
+        return execute(rec, path, quiet, _train_body(rec, True), run_dir=run_dir, done=done)
 
 
 @app.command("eval")
@@ -228,7 +276,6 @@ def eval_(
 ) -> None:
     """Play frozen readout weights of a run (no learning; the paper's Fig. 4c)."""
     from labrl.loop import evaluate
-    from labrl.runs import RunDirectory
 
     source = RunDirectory.open(run_dir)
     rec = load_recipe(source.recipe_path, _overrides(set_, backend, None, None))
@@ -262,7 +309,6 @@ def plot(
 ) -> None:
     """Reward per episode with the 100-episode moving average, one or several runs overlaid."""
     from labrl.plots import plot_rewards
-    from labrl.runs import RunDirectory
     from labrl.task import reward_threshold
 
     dirs = [RunDirectory.open(p) for p in run_dirs]
@@ -271,7 +317,7 @@ def plot(
     if out is None:
         out = dirs[0].plot_path if len(dirs) == 1 else Path("rewards.png")
     plot_rewards(curves, out, title=title, threshold=reward_threshold(recipes[0].env.id))
-    console.print(str(out))
+    say(console, str(out))
 
 
 @app.command()

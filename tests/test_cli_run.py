@@ -41,7 +41,8 @@ def test_run_writes_a_complete_run_directory(out):
     assert all(float(r["return"]) == int(r["steps"]) for r in table)
     assert all(float(r["train_return"]) == -1.0 for r in table if int(r["steps"]) < 200)
     assert sorted(p.name for p in (d / "checkpoints").iterdir())[-1] == "ep000004.npy"
-    assert (d / "state" / "latest.pkl").is_file()
+    assert (d / "state" / "latest.npz").is_file() and not list(d.rglob("*.pkl"))
+    assert not list(d.rglob("*.tmp*")) and (d / "state" / "lock").read_text() == ""
     s = read_summary(d)
     assert s["status"] == "completed" and s["episodes"] == 4 and s["env_id"] == "CartPole-v0"
     assert s["solved_at"] is None and s["backend"] == "sim"
@@ -79,8 +80,10 @@ def test_sigkill_then_resume_gives_the_uninterrupted_episodes(out):
     cut = only_run_dir(out / "cut")
     assert not (cut / "summary.json").exists()  # killed: nothing written on the way out
     assert len(rows(cut)) < 45
+    inode = (cut / "recipe.yaml").stat().st_ino
     res = run_labrl("run", "--resume", str(cut), "--quiet")
     assert res.returncode == 0, res.stderr
+    assert (cut / "recipe.yaml").stat().st_ino == inode  # nothing changed: not rewritten
     assert without_timing(rows(cut)) == without_timing(rows(only_run_dir(out / "ref")))
     assert read_summary(cut)["status"] == "completed"
 
@@ -94,6 +97,67 @@ def test_resume_extends_a_finished_run(out):
     assert run_labrl("run", "--resume", str(d), "--episodes", "5").returncode == 0
     bad = run_labrl("run", "--resume", str(d), "--set", "agent.alpha=1")
     assert bad.returncode == 2 and "only backend.* keys" in bad.stderr
+
+
+def test_resume_keeps_the_backend_and_rewrites_the_recipe_only_on_a_change(out):
+    assert run_labrl("run", "--episodes", "3", "--out", str(out), "--quiet", *QUICK).returncode == 0
+    d = only_run_dir(out)
+    recipe = d / "recipe.yaml"
+    text, inode = recipe.read_text(), recipe.stat().st_ino
+    res = run_labrl("run", "--resume", str(d), "--set", "backend.kind=dde", "--episodes", "5")
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "continues on the backend it started on (sim), not dde" in lines[0]
+    assert recipe.read_text() == text and len(rows(d)) == 3
+    res = run_labrl("run", "--resume", str(d), "--set", "backend.sim.noise_std=0.0", "--quiet")
+    assert res.returncode == 0 and "nothing to do" in res.stdout
+    assert recipe.stat().st_ino == inode
+    res = run_labrl("run", "--resume", str(d), "--episodes", "4", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert yaml.safe_load(recipe.read_text())["run"]["episodes"] == 4
+    assert yaml.safe_load(recipe.read_text())["backend"]["kind"] == "sim"
+
+
+def test_resume_writes_a_missing_summary_and_figure(out):
+    assert run_labrl("run", "--episodes", "3", "--out", str(out), "--quiet", *QUICK).returncode == 0
+    d = only_run_dir(out)
+    first = read_summary(d)
+    # killed after the last state save, before summary.json and rewards.png
+    (d / "summary.json").unlink()
+    (d / "rewards.png").unlink()
+    res = run_labrl("run", "--resume", str(d), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert "nothing to do" not in res.stdout and "status=completed" in res.stdout
+    assert read_summary(d) == first and (d / "rewards.png").read_bytes()[:8] == PNG
+    # an "interrupted" summary of a complete state becomes "completed"
+    (d / "summary.json").write_text(json.dumps({**first, "status": "interrupted"}))
+    assert run_labrl("run", "--resume", str(d), "--quiet").returncode == 0
+    assert read_summary(d)["status"] == "completed"
+    res = run_labrl("run", "--resume", str(d), "--quiet")
+    assert res.returncode == 0 and "nothing to do" in res.stdout
+
+
+def test_errors_are_one_plain_line_without_markup(out, tmp_path, capsys):
+    from labrl.cli import fail
+    from labrl.errors import InputError
+
+    fail(InputError("pip install 'labrl[sweep]' [bold]not bold[/] :smile:\nsecond line"))
+    err = capsys.readouterr().err
+    assert err == (
+        "labrl: error: pip install 'labrl[sweep]' [bold]not bold[/] :smile: second line\n"
+    )
+    res = run_labrl("run", str(tmp_path / "[sweep].yaml"))
+    assert res.returncode == 2
+    assert res.stderr == f"labrl: error: {tmp_path}/[sweep].yaml: recipe file not found\n"
+    # an outcome message (divergence) names its run directory, brackets kept
+    where = out / "[red]x"
+    res = run_labrl(
+        "run", "--episodes", "50", "--out", str(where), "--quiet", "--set", "agent.alpha=5", *QUICK
+    )
+    assert res.returncode == 1
+    (line,) = res.stderr.splitlines()
+    assert line.startswith("labrl: error: the readout weights became NaN/inf")
+    assert line.endswith(f"({only_run_dir(where)})")
 
 
 def test_sigterm_stops_cleanly_and_is_resumable(out):

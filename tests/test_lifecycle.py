@@ -1,0 +1,221 @@
+"""The run lifecycle for one trial and for a group: locks, the backend closed first on every path,
+each trial's summary with its own status, and cleanup errors that never hide the first one."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+
+from labrl import lifecycle, loop
+from labrl.errors import InstrumentError, LockedError
+from labrl.locks import run_lock
+from labrl.recipe import load_recipe
+from labrl.runs import RunDirectory
+from tests.conftest import QUICK
+
+QUICK_SETS = [QUICK[i + 1] for i in range(0, len(QUICK), 2)]
+
+
+def trial_recipe(seed: int, episodes: int):
+    return load_recipe(None, [f"run.episodes={episodes}", f"run.seed={seed}", *QUICK_SETS])
+
+
+@pytest.fixture(autouse=True)
+def private_lock_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("LABRL_LOCK_DIR", str(tmp_path / "locks"))
+
+
+class Recorder:
+    """A real sim backend that logs open/close and what the run directories held at close."""
+
+    def __init__(self, inner, dirs_to_watch, log, close_error=None):
+        self.inner, self.dirs, self.log, self.close_error = inner, dirs_to_watch, log, close_error
+
+    def resources(self):
+        return ["TCPIP0::127.0.0.1::4999::SOCKET"]
+
+    def open(self):
+        self.log.append("open")
+        self.inner.open()
+
+    def close(self):
+        summaries = [d.summary_path.exists() for d in self.dirs]
+        self.log.append(("close", summaries))
+        self.inner.close()
+        if self.close_error is not None:
+            raise self.close_error
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@pytest.fixture
+def group(tmp_path, monkeypatch):
+    """Three trials (seeds 0-2), their run directories, and a make_backend that records."""
+    recipes = [trial_recipe(s, 2) for s in (0, 1, 2)]
+    dirs = []
+    for r in recipes:
+        d = RunDirectory.create(tmp_path, f"seed{r.run.seed}")
+        d.write_recipe(r.to_yaml())
+        dirs.append(d)
+    calls: list[dict] = []
+
+    def make_backend(recipe, **kw):
+        log: list = []
+        calls.append({"recipe": recipe, "kw": kw, "log": log})
+        return Recorder(loop.make_backend(recipe), dirs, log, calls_close_error[0])
+
+    calls_close_error = [None]
+    monkeypatch.setattr(lifecycle, "make_backend", make_backend)
+    return recipes, dirs, calls, calls_close_error
+
+
+def write_rows(dirs, n=3):
+    for i, d in enumerate(dirs):
+        for e in range(n):
+            d.append_episode({"episode": e + 1, "return": float(10 * i + e)})
+
+
+def test_a_group_closes_first_and_writes_each_trials_own_status(group):
+    recipes, dirs, calls, _ = group
+    seen_locked = []
+
+    def body(backend, run_dirs, on_episode):
+        assert run_dirs == dirs
+        for d in run_dirs:  # every directory is owned while the body runs
+            with pytest.raises(LockedError):
+                run_lock(d.path).acquire()
+            seen_locked.append(d)
+        write_rows(run_dirs)
+        on_episode(1, {"episode": 3})
+        return [{"status": "completed"}, {"status": "diverged"}, {"status": "completed"}]
+
+    ticks = []
+    progress = _progress(ticks)
+    outcomes = lifecycle.run_group(recipes, dirs, body, progress=progress)
+    assert calls[0]["kw"] == {"trial_seeds": [0, 1, 2]} and calls[0]["recipe"] is recipes[0]
+    assert calls[0]["log"] == ["open", ("close", [False, False, False])]  # off before records
+    assert [o.status for o in outcomes] == ["completed", "diverged", "completed"]
+    assert [o.code for o in outcomes] == [0, 1, 0]
+    assert outcomes[1].message == lifecycle.DIVERGED and outcomes[0].message is None
+    for d, o, r in zip(dirs, outcomes, recipes, strict=True):
+        s = d.read_summary()
+        assert s["status"] == o.status and s["seed"] == r.run.seed and s["episodes"] == 3
+        assert d.plot_path.stat().st_size > 0
+        assert d.read_meta()["seed"] == r.run.seed
+        with run_lock(d.path):  # released
+            pass
+    assert len(seen_locked) == 3 and ticks == [(1, {"episode": 3})]
+
+
+def _progress(ticks):
+    from contextlib import contextmanager
+
+    @contextmanager
+    def progress():
+        yield lambda trial, row: ticks.append((trial, row))
+
+    return progress()
+
+
+def test_an_interrupted_group_is_interrupted_in_every_trial(group):
+    recipes, dirs, calls, _ = group
+
+    def body(backend, run_dirs, on_episode):
+        write_rows(run_dirs, 1)
+        raise KeyboardInterrupt
+
+    outcomes = lifecycle.run_group(recipes, dirs, body)
+    assert {(o.code, o.status) for o in outcomes} == {(130, "interrupted")}
+    assert calls[0]["log"][-1] == ("close", [False, False, False])
+    assert all(d.read_summary()["status"] == "interrupted" for d in dirs)
+
+
+def test_a_close_that_fails_is_reported_with_the_first_error(group):
+    recipes, dirs, calls, close_error = group
+    close_error[0] = InstrumentError("could not switch the AWG output off")
+
+    def body(backend, run_dirs, on_episode):
+        raise KeyboardInterrupt
+
+    outcomes = lifecycle.run_group(recipes[:1], dirs[:1], body)
+    assert outcomes[0].code == 1
+    assert outcomes[0].message == (
+        "interrupted; the run can be resumed; instrument fault: could not switch the AWG output off"
+    )
+    assert dirs[0].read_summary()["status"] == "interrupted"
+    outcomes = lifecycle.run_group(recipes[:1], dirs[:1], lambda be, ds, cb: [{}])
+    assert outcomes[0].code == 1 and outcomes[0].status == "failed"
+    assert "could not switch the AWG output off" in outcomes[0].message
+
+
+def test_a_record_that_cannot_be_written_does_not_hide_the_first_error(group, monkeypatch):
+    recipes, dirs, calls, _ = group
+
+    def body(backend, run_dirs, on_episode):
+        write_rows(run_dirs, 2)
+        raise InstrumentError("scope lost")
+
+    def no_space(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(lifecycle, "plot_rewards", no_space)
+    outcomes = lifecycle.run_group(recipes, dirs, body)
+    assert [o.message for o in outcomes] == ["instrument fault: scope lost"] * 3
+    assert [o.summary for o in outcomes] == [None] * 3
+    # with nothing else wrong, the write failure is the outcome, one line naming the file
+    outcomes = lifecycle.run_group(recipes[:1], dirs[:1], lambda be, ds, cb: [{}])
+    assert outcomes[0].code == 1
+    assert outcomes[0].message == f"no space left on device writing {dirs[0].plot_path}"
+
+
+def test_one_trial_is_a_group_of_one(tmp_path):
+    rec = load_recipe(None, ["run.episodes=3", *QUICK_SETS])
+    out = lifecycle.run_with_cleanup(
+        rec, tmp_path, lambda be, rd, cb: loop.train(rec, be, rd, on_episode=cb)
+    )
+    assert out.code == 0 and out.summary["episodes"] == 3
+    d = RunDirectory(out.run_dir.path)
+    assert d.load_state()["episode"] == 3
+    d2 = RunDirectory.create(tmp_path, "group")
+    d2.write_recipe(rec.to_yaml())
+    (o,) = lifecycle.run_group(
+        [rec],
+        [d2],
+        lambda be, ds, cb: [loop.train(rec, be, ds[0], on_episode=lambda row: cb(0, row))],
+    )
+    assert o.code == 0 and o.summary["episodes"] == 3
+    assert d2.returns().tolist() == d.returns().tolist()
+    assert np.array_equal(d2.load_checkpoint(3)[1], d.load_checkpoint(3)[1])
+
+
+LOCKSTEP_READY = "trial_seeds" in inspect.signature(loop.make_backend).parameters and hasattr(
+    loop, "train_trials"
+)
+
+
+@pytest.mark.skipif(
+    not LOCKSTEP_READY,
+    reason="lead: runs once labrl.loop has make_backend(trial_seeds=...) and train_trials (H1)",
+)
+def test_a_lockstep_group_through_train_trials_equals_the_trials_alone(tmp_path):
+    recipes = [trial_recipe(s, 3) for s in (0, 1)]
+    dirs = []
+    for r in recipes:
+        d = RunDirectory.create(tmp_path, f"seed{r.run.seed}")
+        d.write_recipe(r.to_yaml())
+        dirs.append(d)
+
+    def body(backend, run_dirs, on_episode):
+        return loop.train_trials(recipes, backend, run_dirs, on_episode, False)
+
+    outcomes = lifecycle.run_group(recipes, dirs, body)
+    assert [o.code for o in outcomes] == [0, 0]
+    for r, d in zip(recipes, dirs, strict=True):
+        alone = lifecycle.run_with_cleanup(
+            r, tmp_path / "alone", lambda be, rd, cb, r=r: loop.train(r, be, rd, on_episode=cb)
+        )
+        assert alone.run_dir.returns().tolist() == d.returns().tolist()
+        assert d.read_summary()["status"] == "completed"
