@@ -321,13 +321,79 @@ def _register_unavailable(name: str, reason: str) -> None:
 _load_plugin_commands()
 
 
-def _register_core_commands() -> None:
-    from labrl.sweep import register_sweep  # imports this module: register after it is built
+# -- sweep commands (labrl.sweep) -------------------------------------------------
+@app.command("sweep")
+@reports_errors
+def sweep(
+    recipe: RecipeArg = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid",
+            help="KEY=V1,V2,... or KEY=start:stop:step (stop included); repeat for a product",
+        ),
+    ] = None,
+    trials: Annotated[
+        int | None, typer.Option(help="seeds per grid point: run.seed = 0..N-1 (default 10)")
+    ] = None,
+    seeds: Annotated[
+        str | None, typer.Option(help="explicit seeds instead, e.g. 0,1,2 or 10:19:1")
+    ] = None,
+    episodes: Annotated[int | None, typer.Option(help="training episodes per trial")] = None,
+    out: Annotated[Path, typer.Option(help="sweep folder: trials.csv, trials/, sweep.png")] = Path(
+        "sweep"
+    ),
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786"),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            min=0, help="LocalCluster worker processes (default: cores); 0: one at a time, here"
+        ),
+    ] = None,
+    retries: Annotated[
+        int, typer.Option(min=0, help="runs again a trial whose worker died, this often")
+    ] = 2,
+    lockstep: Annotated[
+        int,
+        typer.Option(min=1, help="train up to K seeds of a grid point together in one task"),
+    ] = 1,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="override one recipe key for every trial")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run a grid of recipe values x seeds on Dask; collect DIR/trials.csv (Fig. 5)."""
+    from labrl.sweep import plan_sweep, run_sweep
 
-    register_sweep(app)
+    plan = plan_sweep(recipe, grid or [], out, trials, seeds, set_ or [], episodes)
+    code = run_sweep(plan, scheduler, workers, retries, quiet, lockstep=lockstep)
+    raise typer.Exit(code)
 
 
-_register_core_commands()
+@app.command("sweep-plot")
+@reports_errors
+def sweep_plot(
+    sweep_dir: Annotated[Path, typer.Argument(help="a folder made by labrl sweep")],
+    x: Annotated[str | None, typer.Option(help="grid key on the x axis (default: first)")] = None,
+    curve: Annotated[
+        str | None, typer.Option(help="grid key, one curve per value (default: second)")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="figure file .png/.svg/.pdf (default: DIR/sweep.png)")
+    ] = None,
+    title: Annotated[str | None, typer.Option(help="figure title")] = None,
+) -> None:
+    """Best 100-episode average against a grid key, min/max over trials (Fig. 5a/5b)."""
+    from labrl.sweep import plot_sweep_dir
+
+    path = plot_sweep_dir(sweep_dir, out, x=x, curve=curve, title=title)
+    sys.stdout.write(f"{path}\n")
+
+
+# -- end of sweep commands ------------------------------------------------------------
 
 
 def main() -> None:

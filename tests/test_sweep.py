@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-import typer
 from typer.testing import CliRunner
 
+from labrl.cli import app
 from labrl.errors import InputError
 from labrl.sweep import (
     TrialSpec,
@@ -21,11 +21,10 @@ from labrl.sweep import (
     parse_seeds,
     plan_sweep,
     point_id,
-    register_sweep,
     run_sweep,
     run_trial,
 )
-from tests.conftest import LAB_CONFIGS, ROOT
+from tests.conftest import LAB_CONFIGS
 
 PNG = b"\x89PNG\r\n\x1a\n"
 #: 3 CartPole episodes on a noise-free sim: a trial takes well under a second once warm.
@@ -33,29 +32,6 @@ TINY = ["--episodes", "3", "--set", "backend.sim.noise_std=0.0", "--set", "run.s
 TINY_SETS = ["backend.sim.noise_std=0.0", "run.state_interval_s=0"]
 #: With these, agent.alpha=10 makes the weights non-finite within the first episode.
 DIVERGE_SETS = [*TINY_SETS, "agent.learn_start=1", "agent.batch=8"]
-
-
-def sweep_app() -> typer.Typer:
-    """The sweep commands on their own app (labrl.cli registers them the same way)."""
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    register_sweep(app)
-    register_sweep(app)  # idempotent: a second registration adds nothing
-    return app
-
-
-def sweep_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
-    """``labrl sweep ...`` in a fresh process, as a user runs it."""
-    code = "from labrl.cli import app; from labrl.sweep import register_sweep; "
-    code += "register_sweep(app); app()"
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    return subprocess.run(
-        [sys.executable, "-c", code, "sweep", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-        cwd=ROOT,
-    )
 
 
 def read_rows(out: Path) -> list[dict[str, str]]:
@@ -160,7 +136,7 @@ def test_awg_osc_sweeps_run_one_trial_at_a_time(tmp_path):
 )
 def test_bad_input_exits_2_naming_the_key_before_anything_runs(tmp_path, args, words):
     out = tmp_path / "s"
-    res = CliRunner().invoke(sweep_app(), ["sweep", "--out", str(out), *args])
+    res = CliRunner().invoke(app, ["sweep", "--out", str(out), *args])
     assert res.exit_code == 2, res.output
     for w in words:
         assert w in res.output
@@ -172,7 +148,7 @@ def test_tiny_sweep_on_a_2_worker_cluster_then_resume_skips_finished_trials(tmp_
     out = tmp_path / "sweep"
     args = ["--grid", "reservoir.input_bias=0.8,0", "--trials", "2", *TINY, "--out", str(out)]
     sched = ["--scheduler", cluster.scheduler_address]
-    res = CliRunner().invoke(sweep_app(), ["sweep", *args, *sched])
+    res = CliRunner().invoke(app, ["sweep", *args, *sched])
     assert res.exit_code == 0, res.output
     assert "4 of 4 trials completed, 0 failed" in res.output
     rows = read_rows(out)
@@ -196,7 +172,7 @@ def test_tiny_sweep_on_a_2_worker_cluster_then_resume_skips_finished_trials(tmp_
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("trials/*/episodes.csv")}
 
     # The same command again: nothing runs, nothing is added.
-    again = CliRunner().invoke(sweep_app(), ["sweep", *args, *sched])
+    again = CliRunner().invoke(app, ["sweep", *args, *sched])
     assert again.exit_code == 0, again.output
     assert "4 of 4 trials completed" in again.output
     assert read_rows(out) == rows
@@ -204,7 +180,7 @@ def test_tiny_sweep_on_a_2_worker_cluster_then_resume_skips_finished_trials(tmp_
 
     # One more seed: only its two trials run (here one at a time, in this process).
     more = CliRunner().invoke(
-        sweep_app(),
+        app,
         ["sweep", *args[:2], "--trials", "3", *TINY, "--out", str(out), "--workers", "0"],
     )
     assert more.exit_code == 0, more.output
@@ -212,7 +188,7 @@ def test_tiny_sweep_on_a_2_worker_cluster_then_resume_skips_finished_trials(tmp_
     assert sorted(r["seed"] for r in new) == ["2", "2"] and len(list(out.glob("trials/*"))) == 6
     # Another recipe in the same folder is refused, not mixed in.
     other = CliRunner().invoke(
-        sweep_app(), ["sweep", *args[:4], "--episodes", "4", "--out", str(out), "--workers", "0"]
+        app, ["sweep", *args[:4], "--episodes", "4", "--out", str(out), "--workers", "0"]
     )
     assert other.exit_code == 2 and "another recipe" in other.output
 
@@ -222,7 +198,7 @@ def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, cluster):
     sets = [a for s in DIVERGE_SETS for a in ("--set", s)]
     args = ["sweep", "--grid", "agent.alpha=4e-4,10", "--trials", "2", "--episodes", "3", *sets]
     args += ["--out", str(out), "--scheduler", cluster.scheduler_address, "--quiet"]
-    res = CliRunner().invoke(sweep_app(), args)
+    res = CliRunner().invoke(app, args)
     assert res.exit_code == 1, res.output
     rows = read_rows(out)
     assert len(rows) == 4
@@ -232,7 +208,7 @@ def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, cluster):
     assert all("NaN/inf" in r["message"] for r in by_alpha["10"])
     assert "2 of 4 trials completed, 2 failed" in res.output
     # Re-running retries only the failed trials, from scratch.
-    res = CliRunner().invoke(sweep_app(), args)
+    res = CliRunner().invoke(app, args)
     assert res.exit_code == 1
     rows = read_rows(out)
     assert len(rows) == 6 and {r["agent.alpha"] for r in rows[4:]} == {"10"}
@@ -366,8 +342,7 @@ def test_labrl_run_and_sweep_planning_do_not_import_dask(tmp_path):
 import sys
 from typer.testing import CliRunner
 from labrl.cli import app
-from labrl.sweep import register_sweep, plan_sweep
-register_sweep(app)
+from labrl.sweep import plan_sweep
 res = CliRunner().invoke(app, ["run", "--episodes", "1", "--out", {str(tmp_path)!r}, "--quiet"])
 assert res.exit_code == 0, res.output
 plan_sweep(None, ["reservoir.input_bias=0,1"], {str(tmp_path / "s")!r}, trials=1)

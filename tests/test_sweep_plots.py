@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import typer
 from typer.testing import CliRunner
 
+from labrl.cli import app
 from labrl.errors import InputError
-from labrl.sweep import register_sweep
-from labrl.sweep_plots import load_sweep, plot_sweep_dir, sweep_table
+from labrl.plots import plot_sweep, sweep_table
+from labrl.sweep import load_sweep, plot_sweep_dir
 
 PNG = b"\x89PNG\r\n\x1a\n"
 B, K = "reservoir.input_bias", "backend.dde.feedback_strength"
@@ -94,8 +94,6 @@ def test_figure_files_by_extension(tmp_path, suffix, magic):
 
 def test_sweep_plot_command_defaults_and_errors(tmp_path):
     d = fake_sweep(tmp_path / "s")
-    app = typer.Typer(add_completion=False)
-    register_sweep(app)
     runner = CliRunner()
     res = runner.invoke(app, ["sweep-plot", str(d)])
     assert res.exit_code == 0, res.output
@@ -119,7 +117,5 @@ def test_short_runs_plot_the_mean_return(tmp_path):
     d = fake_sweep(tmp_path / "s", episodes=3)
     rows, _ = load_sweep(d)
     with pytest.raises(InputError, match="best_ma100"):
-        from labrl.sweep_plots import plot_sweep
-
         plot_sweep(rows, tmp_path / "x.png", B, K)
     assert plot_sweep_dir(d).read_bytes()[:8] == PNG

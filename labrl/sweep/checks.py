@@ -1,0 +1,146 @@
+"""Checks that refuse a sweep before anything is written: its tasks, options and memory.
+
+Each raises :class:`~labrl.errors.InputError` with one line naming the option
+or key and, for memory, how much is needed against how much the machine has.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from typing import TYPE_CHECKING
+
+from labrl.errors import InputError
+from labrl.recipe import Recipe
+
+if TYPE_CHECKING:
+    from labrl.sweep.plan import SweepPlan
+
+GIB = 2**30
+
+
+def check_task(recipe: Recipe) -> None:
+    """Build the recipe's task and its observation bounds (Eq. (1)) once, then close it.
+
+    Raises:
+        InputError: the task id, its kwargs or ``env.obs_low``/``obs_high`` are refused.
+    """
+    from labrl.encoding import observation_bounds
+    from labrl.task import make_env
+
+    env = make_env(recipe)
+    try:
+        space = env.observation_space
+        observation_bounds(
+            recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
+        )
+    finally:
+        env.close()
+
+
+def trial_bytes(recipe: Recipe) -> int:
+    """Memory estimate of one trial, bytes.
+
+    The replay memory, ``agent.memory`` transitions of 2 node vectors of
+    ``reservoir.nodes`` float32 values, plus the reservoir: its delay history
+    and noise of ``nodes x samples_per_node`` float64 values (4 such arrays;
+    ``samples_per_node`` is 1 for a backend without it) and its input and
+    output vectors.
+    """
+    nodes = recipe.reservoir.nodes
+    replay = recipe.agent.memory * 2 * nodes * 4
+    samples = getattr(recipe.backend_settings(), "samples_per_node", 1)
+    reservoir = nodes * 8 * (4 * samples + 2)
+    return replay + reservoir
+
+
+def available_memory() -> int | None:
+    """Memory this machine can give without swapping, bytes (None if unknown).
+
+    Linux's ``MemAvailable`` (free memory plus the page cache it can drop), else
+    ``os.sysconf`` free pages x page size.
+    """
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _gib(n: float) -> str:
+    return f"{n / GIB:,.1f} GiB"
+
+
+def check_memory(
+    plan: SweepPlan, lockstep: int, workers: int | None, scheduler: str | None
+) -> None:
+    """Refuse trials that would not fit in this machine's memory at once.
+
+    At once: one task in this process (instruments, ``--workers 0``), else one
+    per local worker (at most as many as there are tasks). Each task holds up
+    to ``lockstep`` trials of :func:`trial_bytes`. Workers of a ``--scheduler``
+    run elsewhere and are not checked.
+
+    Raises:
+        InputError: the estimate exceeds :func:`available_memory`.
+    """
+    if scheduler is not None:
+        return
+    group = min(max(1, lockstep), len(plan.seeds))
+    n_points = math.prod(len(a.texts) for a in plan.axes)
+    n_tasks = n_points * math.ceil(len(plan.seeds) / group)
+    sequential = plan.sequential or workers == 0
+    at_once = 1 if sequential else min(workers or os.cpu_count() or 1, n_tasks)
+    need = at_once * group * plan.trial_bytes
+    have = available_memory()
+    if have is None or need <= have:
+        return
+    per_trial = "agent.memory x 2 node vectors x reservoir.nodes x 4 bytes, plus the reservoir"
+    if group > 1:
+        what = f"--lockstep {lockstep}: {at_once} group(s) of {group} trials at once need"
+        advice = "lower --lockstep, --workers or agent.memory"
+    else:
+        what = f"agent.memory: {at_once} trial(s) at once need"
+        advice = "lower agent.memory or reservoir.nodes" + ("" if sequential else ", or --workers")
+    raise InputError(
+        f"{what} about {_gib(need)} ({per_trial} = {_gib(plan.trial_bytes)} per trial); "
+        f"this machine has {_gib(have)} available; {advice}"
+    )
+
+
+def check_run_options(
+    plan: SweepPlan, lockstep: int, workers: int | None, scheduler: str | None
+) -> None:
+    """The options of :func:`labrl.sweep.run_sweep`, checked against the plan.
+
+    Raises:
+        InputError: ``--workers`` with ``--scheduler``, a lockstep group the backend or
+            the update rule cannot run, Dask missing, or too little memory.
+    """
+    if scheduler is not None and workers is not None:
+        raise InputError("--workers sizes a local cluster; give it or --scheduler, not both")
+    if workers is not None and workers < 0:
+        raise InputError(f"--workers {workers}: 0 (in this process) or more")
+    if lockstep < 1:
+        raise InputError(f"--lockstep {lockstep}: at least 1 trial per group")
+    if lockstep > 1:
+        if plan.sequential:
+            raise InputError("--lockstep: instrument backends run one trial at a time")
+        if plan.updates != {"sequential"}:
+            raise InputError("--lockstep: needs agent.update=sequential")
+    if not (plan.sequential or workers == 0) and importlib.util.find_spec("distributed") is None:
+        raise InputError(
+            "labrl sweep runs trials on Dask: pip install 'labrl[sweep]' "
+            "(or --workers 0 for one trial at a time in this process)"
+        )
+    check_memory(plan, lockstep, workers, scheduler)
+
+
+__all__ = ["available_memory", "check_memory", "check_run_options", "check_task", "trial_bytes"]
