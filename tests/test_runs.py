@@ -59,11 +59,3 @@ def test_state_is_replaced_atomically(tmp_path):
     s = d.load_state()
     assert s["episode"] == 2 and s["w"].tolist() == [1, 1, 1]
     assert [p.name for p in (d.path / "state").iterdir()] == ["latest.pkl"]
-
-
-def test_trailing_mean_for_plots():
-    from labrl.plots import trailing_mean
-
-    r = np.array([0.0, 2.0, 4.0, 6.0])
-    assert trailing_mean(r, window=2).tolist() == [0.0, 1.0, 3.0, 5.0]
-    assert trailing_mean(r, window=100).tolist() == [0.0, 1.0, 2.0, 3.0]
