@@ -67,10 +67,6 @@ def plot_rewards(
 ) -> Path:
     """Reward per episode (thin) and its moving average (thick) for one or several runs.
 
-    The average is :func:`labrl.runs.moving_average` (full windows), drawn at
-    the window's last episode, from episode ``window`` on: the curve
-    summary.json's ``best_ma100`` and ``solved_at`` are read from.
-
     Args:
         curves: (label, returns) pairs; each run gets its own colour.
         out: the figure file (.png, .svg, .pdf).
@@ -78,6 +74,21 @@ def plot_rewards(
     """
     out = Path(out)
     _check_out(out)
+    return save_figure(reward_figure(curves, title, threshold, window), out)
+
+
+def reward_figure(
+    curves: Sequence[tuple[str, np.ndarray]],
+    title: str | None = None,
+    threshold: float | None = None,
+    window: int = 100,
+) -> Figure:
+    """The figure :func:`plot_rewards` writes.
+
+    The average is :func:`labrl.runs.moving_average` (full windows), drawn at
+    each window's last episode from episode ``window`` on: the curve that
+    summary.json's ``best_ma100`` and ``solved_at`` are read from.
+    """
     fig = Figure(figsize=(7.0, 4.0), dpi=110)
     ax = fig.subplots()
     colours = _colours()
@@ -113,7 +124,7 @@ def plot_rewards(
         ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    return save_figure(fig, out)
+    return fig
 
 
 # -- sweep figures -------------------------------------------------------------------------
@@ -242,4 +253,11 @@ def plot_sweep(
     return save_figure(fig, out)
 
 
-__all__ = ["key_label", "plot_rewards", "plot_sweep", "save_figure", "sweep_table"]
+__all__ = [
+    "key_label",
+    "plot_rewards",
+    "plot_sweep",
+    "reward_figure",
+    "save_figure",
+    "sweep_table",
+]
