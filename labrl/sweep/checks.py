@@ -11,7 +11,7 @@ import math
 import os
 from typing import TYPE_CHECKING
 
-from labrl.errors import InputError
+from labrl.errors import Error, InputError
 from labrl.recipe import Recipe
 
 if TYPE_CHECKING:
@@ -21,7 +21,7 @@ GIB = 2**30
 
 
 def check_task(recipe: Recipe) -> None:
-    """Build the recipe's task and its observation bounds (Eq. (1)) once, then close it.
+    """Build the recipe's task, reset it once, check its observation bounds (Eq. (1)), close it.
 
     Raises:
         InputError: the task id, its kwargs or ``env.obs_low``/``obs_high`` are refused.
@@ -29,14 +29,24 @@ def check_task(recipe: Recipe) -> None:
     from labrl.encoding import observation_bounds
     from labrl.task import make_env
 
-    env = make_env(recipe)
+    env = None
     try:
+        env = make_env(recipe)
+        env.reset(seed=0)  # what a task's renderer or wrappers refuse shows here, not in a trial
         space = env.observation_space
         observation_bounds(
             recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
         )
+    except Error:
+        raise
+    except Exception as exc:  # the task's own check of its arguments
+        raise InputError(
+            f"env: {recipe.env.id} with env.kwargs {recipe.env.kwargs} cannot be made: "
+            f"{type(exc).__name__}: {exc}"
+        ) from None
     finally:
-        env.close()
+        if env is not None:
+            env.close()
 
 
 def trial_bytes(recipe: Recipe) -> int:

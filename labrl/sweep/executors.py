@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from labrl.errors import InputError
@@ -82,24 +82,40 @@ def worker_threads_env(workers: int) -> dict[str, str]:
     return {"NUMBA_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // max(1, workers)))}
 
 
-def _connect(scheduler: str | None, workers: int) -> tuple[Any, Any]:
-    """(client, local cluster or None): a LocalCluster on loopback, or ``scheduler``."""
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, workers: int, retries: int) -> Iterator[Any]:
+    """A Dask client, on a LocalCluster of ``workers`` processes on loopback or on
+    ``scheduler``; closed (and the local cluster with it) on every path.
+
+    Raises:
+        InputError: ``scheduler`` cannot be reached.
+    """
+    import dask
     from distributed import Client, LocalCluster
 
-    if scheduler is not None:
-        try:
-            return Client(scheduler, timeout="10s"), None
-        except (OSError, TimeoutError, ValueError, TypeError) as exc:
-            raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",  # loopback only, any free port
-        env=worker_threads_env(workers),
-    )
-    return Client(cluster), cluster
+    cluster = None
+    with dask.config.set({"distributed.scheduler.allowed-failures": retries, **WORKER_QUIET}):
+        if scheduler is not None:
+            try:
+                client = Client(scheduler, timeout="10s")
+            except (OSError, TimeoutError, ValueError, TypeError) as exc:
+                raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+        else:
+            cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address="127.0.0.1:0",  # loopback only, any free port
+                env=worker_threads_env(workers),
+            )
+            client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def _running(client: Any, by_key: dict[str, list[TrialSpec]]) -> int:
@@ -113,23 +129,16 @@ def _running(client: Any, by_key: dict[str, list[TrialSpec]]) -> int:
 
 
 def run_dask(
-    tasks: list[Task],
-    record: Record,
-    progress: SweepProgress,
-    scheduler: str | None,
-    workers: int,
-    retries: int,
+    client: Any, tasks: list[Task], record: Record, progress: SweepProgress, retries: int
 ) -> None:
-    """Tasks on a Dask cluster, recorded as they finish.
+    """Tasks on the cluster of ``client`` (:func:`dask_client`), recorded as they finish.
 
     A worker that dies loses only its task, which the scheduler runs again up to
-    ``retries`` times; after that its trials are recorded as failed.
+    ``retries`` times; after that its trials are recorded as failed. The tasks
+    not yet finished are cancelled on every path (Ctrl-C included).
     """
-    import dask
     from distributed import as_completed
 
-    with dask.config.set({"distributed.scheduler.allowed-failures": retries, **WORKER_QUIET}):
-        client, cluster = _connect(scheduler, workers)
     futures = []
     try:
         by_key: dict[str, list[TrialSpec]] = {}
@@ -162,9 +171,13 @@ def run_dask(
     finally:
         with contextlib.suppress(Exception):
             client.cancel(futures)
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
-__all__ = ["WORKER_QUIET", "make_tasks", "run_dask", "run_sequential", "worker_threads_env"]
+__all__ = [
+    "WORKER_QUIET",
+    "dask_client",
+    "make_tasks",
+    "run_dask",
+    "run_sequential",
+    "worker_threads_env",
+]

@@ -119,13 +119,27 @@ def grid_value_key(text: str) -> str:
     return repr(value)
 
 
-def parse_grid(item: str) -> Axis:
-    """``KEY=V1,V2,...`` (each ``Vi`` a YAML value or a ``start:stop:step`` range) -> Axis.
+def split_values(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets and quotes: ``[0,1],[2,3]`` is two values."""
+    pieces, depth, quote, start = [], 0, "", 0
+    for i, c in enumerate(text):
+        if quote:
+            quote = "" if c == quote else quote
+        elif c in "'\"":
+            quote = c
+        elif c in "[{":
+            depth += 1
+        elif c in "]}":
+            depth = max(0, depth - 1)
+        elif c == "," and depth == 0:
+            pieces.append(text[start:i])
+            start = i + 1
+    pieces.append(text[start:])
+    return pieces
 
-    Raises:
-        InputError: no ``=``, a malformed key, no values, a repeated value, over
-            MAX_TRIALS values.
-    """
+
+def _split_item(item: str) -> tuple[str, list[str]]:
+    """``KEY=V1,V2,...`` -> (key, value pieces), the key and pieces checked."""
     if "=" not in item:
         raise InputError(f"--grid {item!r}: expected KEY=V1,V2,... or KEY=start:stop:step")
     key, _, rest = item.partition("=")
@@ -136,12 +150,34 @@ def parse_grid(item: str) -> Axis:
         )
     if key == "run.seed":
         raise InputError("--grid run.seed: the seeds are the trials; use --trials N or --seeds")
-    pieces = [piece.strip() for piece in rest.split(",")]
+    pieces = [piece.strip() for piece in split_values(rest)]
     if any(not piece for piece in pieces):
         raise InputError(f"--grid {key}: empty value in {rest!r}")
-    # Count first: the axis is refused before a list of its values exists.
+    return key, pieces
+
+
+def axis_length(item: str) -> tuple[str, int]:
+    """(key, number of values) of a ``--grid`` item, counted without listing the values.
+
+    Raises:
+        InputError: as :func:`parse_grid`, for the key and the ranges.
+    """
+    key, pieces = _split_item(item)
+    return key, sum(_count(piece) for piece in pieces)
+
+
+def parse_grid(item: str) -> Axis:
+    """``KEY=V1,V2,...`` (each ``Vi`` a YAML value or a ``start:stop:step`` range) -> Axis.
+
+    A value may hold commas inside brackets or quotes (``env.obs_low=[0,0],[1,1]``).
+
+    Raises:
+        InputError: no ``=``, a malformed key, no values, a repeated value, over
+            MAX_TRIALS values.
+    """
+    key, pieces = _split_item(item)
     n_values = sum(_count(piece) for piece in pieces)
-    if n_values > MAX_TRIALS:
+    if n_values > MAX_TRIALS:  # refused before a list of its values exists
         raise InputError(
             f"--grid {key}: {n_values:,} values, over the limit of {MAX_TRIALS:,} trials"
         )
@@ -182,18 +218,19 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def check_size(axes: Sequence[Axis], n_seeds: int) -> int:
-    """The number of trials (the product of the axis lengths x seeds), before expanding.
+def check_size(lengths: Sequence[tuple[str, int]], n_seeds: int) -> int:
+    """The number of trials, the product of the axis lengths x seeds, from the lengths
+    (:func:`axis_length`): a sweep is refused before its grid is expanded.
 
     Raises:
         InputError: over :data:`MAX_TRIALS`, naming each axis and its length.
     """
-    n = math.prod(len(a.texts) for a in axes) * n_seeds
+    n = math.prod(length for _, length in lengths) * n_seeds
     if n > MAX_TRIALS:
-        sizes = " x ".join(f"{a.key} ({len(a.texts):,} values)" for a in axes)
+        sizes = "".join(f"{key} ({length:,} values) x " for key, length in lengths)
         raise InputError(
-            f"--grid: {sizes} x {n_seeds:,} seeds = {n:,} trials, over the limit of "
-            f"{MAX_TRIALS:,}; sweep fewer values"
+            f"{'--grid' if lengths else '--trials'}: {sizes}{n_seeds:,} seeds = {n:,} trials, "
+            f"over the limit of {MAX_TRIALS:,}; sweep fewer values or seeds"
         )
     return n
 
@@ -209,10 +246,12 @@ def expand(axes: Sequence[Axis]) -> list[dict[str, str]]:
 __all__ = [
     "MAX_TRIALS",
     "Axis",
+    "axis_length",
     "check_size",
     "expand",
     "expand_range",
     "grid_value_key",
     "parse_grid",
     "parse_seeds",
+    "split_values",
 ]

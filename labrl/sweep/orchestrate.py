@@ -18,7 +18,7 @@ from typing import Any
 
 from labrl.errors import Error, InputError
 from labrl.sweep.checks import check_run_options
-from labrl.sweep.executors import make_tasks, run_dask, run_sequential
+from labrl.sweep.executors import dask_client, make_tasks, run_dask, run_sequential
 from labrl.sweep.ledger import (
     FIGURE_FILE,
     LOCK_FILE,
@@ -211,13 +211,18 @@ def run_sweep(
                 made.clear()  # the sweep has results now: nothing of it is removed
                 return row.get("status") == "completed"
 
-            with sigterm_as_interrupt(), SweepProgress(len(plan.trials), done, quiet) as progress:
+            with contextlib.ExitStack() as stack:
+                stack.enter_context(sigterm_as_interrupt())
                 try:
-                    if tasks and sequential:
-                        interrupted = run_sequential(tasks, record, progress)
-                    elif tasks:
+                    client = None
+                    if tasks and not sequential:  # connected before the display starts
                         n = workers or os.cpu_count() or 1
-                        run_dask(tasks, record, progress, scheduler, n, retries)
+                        client = stack.enter_context(dask_client(scheduler, n, retries))
+                    progress = stack.enter_context(SweepProgress(len(plan.trials), done, quiet))
+                    if client is not None:
+                        run_dask(client, tasks, record, progress, retries)
+                    elif tasks:
+                        interrupted = run_sequential(tasks, record, progress)
                 except KeyboardInterrupt:
                     interrupted = True
             n_ok, n_failed = _counts(plan, trials.read())

@@ -21,7 +21,15 @@ import yaml
 from labrl.errors import InputError, RecipeError
 from labrl.recipe import Recipe, load_recipe
 from labrl.sweep.checks import check_task, trial_bytes
-from labrl.sweep.grid import Axis, check_size, expand, grid_value_key, parse_grid, parse_seeds
+from labrl.sweep.grid import (
+    Axis,
+    axis_length,
+    check_size,
+    expand,
+    grid_value_key,
+    parse_grid,
+    parse_seeds,
+)
 from labrl.sweep.ledger import LEAD_COLUMNS, TAIL_COLUMNS
 
 #: Seeds per grid point without ``--trials`` or ``--seeds`` (the paper's trial count).
@@ -106,18 +114,29 @@ def recipe_sha(recipe: Recipe) -> str:
 
 
 # -- planning ---------------------------------------------------------------------------
-def _seed_list(axes: list[Axis], trials: int | None, seeds: str | None) -> list[int]:
-    """The seeds of every point; the sweep's size is checked before they are listed."""
+#: A run.seed no recipe holds: its text in a dumped recipe is replaced by each seed's.
+_SEED_MARK = "918273645546372819"
+
+
+def _seed_template(recipe: Recipe) -> str:
+    """The recipe's recipe.yaml (``Recipe.to_yaml``) with run.seed as :data:`_SEED_MARK`."""
+    resolved = recipe.to_dict()
+    resolved["run"]["seed"] = int(_SEED_MARK)
+    text = yaml.safe_dump(resolved, sort_keys=False)
+    if text.count(_SEED_MARK) != 1:  # pragma: no cover - the mark is in no other value
+        raise InputError(f"{recipe.source}: a value equals the seed mark {_SEED_MARK}")
+    return text
+
+
+def _seed_list(trials: int | None, seeds: str | None) -> list[int]:
     if seeds is not None:
         seed_list = parse_seeds(seeds)
         if trials is not None and trials != len(seed_list):
             raise InputError(f"--trials {trials} but --seeds gives {len(seed_list)} seeds")
-        check_size(axes, len(seed_list))
         return seed_list
     n = DEFAULT_TRIALS if trials is None else trials
     if n < 1:
         raise InputError(f"--trials {n}: at least one trial per point")
-    check_size(axes, n)
     return list(range(n))
 
 
@@ -187,9 +206,12 @@ def plan_sweep(
     from labrl.backend import get_backend
     from labrl.task import reward_threshold
 
+    lengths = [axis_length(g) for g in grid]
+    n_seeds = axis_length(f"seeds={seeds}")[1] if seeds is not None else trials
+    check_size(lengths, max(1, DEFAULT_TRIALS if n_seeds is None else n_seeds))
     axes = [parse_grid(g) for g in grid]
     _check_options(axes, sets)
-    seed_list = _seed_list(axes, trials, seeds)
+    seed_list = _seed_list(trials, seeds)
 
     base = list(sets) + ([f"run.episodes={episodes}"] if episodes is not None else [])
     recipe_str = None if recipe is None else str(Path(recipe).resolve())
@@ -213,11 +235,10 @@ def plan_sweep(
             check_task(rec)  # a bad task is bad input: fail before anything runs
             tasks_checked.add(task)
         pid = point_id(point)
-        resolved = rec.to_dict()
+        text = _seed_template(rec)
         for s in seed_list:
-            # Seeds change only run.seed: the digest of each seed's recipe.yaml without a reload.
-            resolved["run"]["seed"] = s
-            sha = hashlib.sha256(yaml.safe_dump(resolved, sort_keys=False).encode()).hexdigest()
+            # Seeds change only run.seed: each seed's recipe.yaml without a reload or a dump.
+            sha = hashlib.sha256(text.replace(_SEED_MARK, str(s)).encode()).hexdigest()
             specs.append(
                 TrialSpec(
                     recipe=recipe_str,
