@@ -119,3 +119,41 @@ def test_short_runs_plot_the_mean_return(tmp_path):
     with pytest.raises(InputError, match="best_ma100"):
         plot_sweep(rows, tmp_path / "x.png", B, K)
     assert plot_sweep_dir(d).read_bytes()[:8] == PNG
+
+
+def test_reward_average_is_the_runs_moving_average_from_episode_100():
+    from labrl.plots import reward_figure
+    from labrl.runs import moving_average
+
+    returns = np.random.default_rng(0).integers(8, 200, 150).astype(float)
+    ax = reward_figure([("run", returns)], threshold=195.0).axes[0]
+    raw, average = ax.get_lines()[:2]
+    assert list(raw.get_xdata()) == list(range(1, 151))
+    assert list(average.get_xdata()) == list(range(100, 151))
+    assert np.array_equal(average.get_ydata(), moving_average(returns))
+    # under 100 episodes there is no 100-episode average to draw
+    assert len(reward_figure([("run", returns[:99])]).axes[0].get_lines()) == 1
+
+
+def test_plots_leave_matplotlib_as_they_found_it(tmp_path):
+    """No pyplot, no backend switch: a notebook that imports labrl.plots keeps its own."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+import matplotlib
+backend = dict.__getitem__(matplotlib.rcParams, "backend")
+import numpy as np
+from labrl.plots import plot_rewards, plot_sweep
+plot_rewards([("r", np.arange(120.0))], {str(tmp_path / "r.png")!r}, threshold=100.0)
+rows = [dict(x="0.1", status="completed", best_ma100="1"), dict(x="0.2", status="completed",
+        best_ma100="2")]
+plot_sweep(rows, {str(tmp_path / "s.svg")!r}, "x")
+assert dict.__getitem__(matplotlib.rcParams, "backend") is backend, "backend switched"
+assert "matplotlib.pyplot" not in sys.modules, "pyplot imported"
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "r.png").read_bytes()[:8] == PNG
+    assert (tmp_path / "s.svg").read_bytes()[:5] == b"<?xml"
