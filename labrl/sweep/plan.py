@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,14 +118,17 @@ def recipe_sha(recipe: Recipe) -> str:
 _SEED_MARK = "918273645546372819"
 
 
-def _seed_template(recipe: Recipe) -> str:
-    """The recipe's recipe.yaml (``Recipe.to_yaml``) with run.seed as :data:`_SEED_MARK`."""
+def _seed_yamls(recipe: Recipe, seeds: Sequence[int]) -> Iterator[str]:
+    """Each seed's recipe.yaml (``Recipe.to_yaml`` with ``run.seed``), from one dump."""
     resolved = recipe.to_dict()
     resolved["run"]["seed"] = int(_SEED_MARK)
     text = yaml.safe_dump(resolved, sort_keys=False)
-    if text.count(_SEED_MARK) != 1:  # pragma: no cover - the mark is in no other value
-        raise InputError(f"{recipe.source}: a value equals the seed mark {_SEED_MARK}")
-    return text
+    for s in seeds:
+        if text.count(_SEED_MARK) == 1:
+            yield text.replace(_SEED_MARK, str(s))
+        else:  # another value holds the mark's digits: dump each seed's recipe
+            resolved["run"]["seed"] = s
+            yield yaml.safe_dump(resolved, sort_keys=False)
 
 
 def _seed_list(trials: int | None, seeds: str | None) -> list[int]:
@@ -235,10 +238,9 @@ def plan_sweep(
             check_task(rec)  # a bad task is bad input: fail before anything runs
             tasks_checked.add(task)
         pid = point_id(point)
-        text = _seed_template(rec)
-        for s in seed_list:
-            # Seeds change only run.seed: each seed's recipe.yaml without a reload or a dump.
-            sha = hashlib.sha256(text.replace(_SEED_MARK, str(s)).encode()).hexdigest()
+        # Seeds change only run.seed: each seed's recipe.yaml without a reload.
+        for s, text in zip(seed_list, _seed_yamls(rec, seed_list), strict=True):
+            sha = hashlib.sha256(text.encode()).hexdigest()
             specs.append(
                 TrialSpec(
                     recipe=recipe_str,
