@@ -187,7 +187,9 @@ def test_run_on_an_awg_that_turns_slow_ends_with_exit_1_and_output_off(emu, tmp_
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
     said = [line for line in r.stderr.splitlines() if "could not be verified off" in line]
     if verify_s < 2.5:  # the read-back cannot come in time: one line says so
-        assert len(said) == 1 and said[0].endswith("switch it off at the instrument"), r.stderr
+        # one line: the step's fault, then the unverified output, then the run directory
+        assert len(said) == 1 and "switch it off at the instrument" in said[0], r.stderr
+        assert said[0].startswith("labrl: error: instrument fault: awg-osc: step failed")
     else:
         assert said == [] and "instrument fault" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr

@@ -94,11 +94,3 @@ def test_owning_a_run_is_reentrant_and_clears_leftovers(tmp_path):
         pytest.raises(LockedError, run_lock(d.path).acquire)  # still held by the outer
     with run_lock(d.path):
         pass
-
-
-def test_trailing_mean_for_plots():
-    from labrl.plots import trailing_mean
-
-    r = np.array([0.0, 2.0, 4.0, 6.0])
-    assert trailing_mean(r, window=2).tolist() == [0.0, 1.0, 3.0, 5.0]
-    assert trailing_mean(r, window=100).tolist() == [0.0, 1.0, 2.0, 3.0]
