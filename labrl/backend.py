@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import abc
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -62,6 +63,9 @@ class ReservoirBackend(abc.ABC):
     Settings: ClassVar[type[BaseModel]] = NoSettings
     #: False for instruments: the same input does not give the same nodes.
     deterministic: ClassVar[bool] = True
+    #: The run directory, set by the run lifecycle once it exists (None outside a run);
+    #: a backend may keep raw records there (awg-osc: traces/).
+    run_path: Path | None = None
 
     def __init__(self, recipe: Recipe, settings: BaseModel, rng: np.random.Generator):
         self.recipe = recipe

@@ -109,6 +109,7 @@ def run_with_cleanup(
             run_dir.write_meta(
                 {"seed": recipe.run.seed, "backend": backend.describe(), **(meta or {})}
             )
+            backend.run_path = run_dir.path  # where a backend may keep raw records (traces/)
             with progress if progress is not None else nullcontext(_ignore) as on_episode:
                 body(backend, run_dir, on_episode)
         except KeyboardInterrupt:
