@@ -40,6 +40,10 @@ averaged, then normalised to the fraction of the MZM's peak transmission,
 ``(volts - dark) / peak`` (cos^2 in [0, 1] plus noise; DESIGN.md), with
 ``peak``/``dark`` from the calibration or the nominal ``peak_volts``/``dark_volts``.
 
+Traces. With ``trace_every: N`` every N-th step's scope record, where the
+preamble and each node's averaged samples lie in it, and the node states go to
+``traces/`` in the run directory (:mod:`labrl.traces`).
+
 Faults. A timeout or a lost connection during a step is retried up to
 ``retries`` times (close, reconnect, reconfigure, repeat the step); then
 :class:`labrl.errors.InstrumentError`. An error either instrument reports
@@ -71,6 +75,7 @@ from drivers.waveform import (
 )
 from labrl.backend import ReservoirBackend
 from labrl.errors import InstrumentError, SafetyError
+from labrl.traces import write_trace
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +167,9 @@ class Settings(_Section):
     )
     retries: int = Field(3, ge=0, le=100, description="retries of a step after a timeout/lost link")
     retry_delay_s: float = Field(0.5, ge=0, le=600, description="pause before a retry, s")
+    trace_every: int = Field(
+        0, ge=0, description="keep every N-th step's record and nodes in traces/ (0: off)"
+    )
 
     @model_validator(mode="after")
     def _integral_samples(self, info: ValidationInfo) -> Settings:
@@ -235,6 +243,10 @@ class AwgOscBackend(ReservoirBackend):
         self._reset_stats()
         self.last_record: np.ndarray | None = None
         self.last_start: int | None = None
+        # Step and episode counts of the run, for traces/ (kept in get_state for --resume).
+        self._run_steps = 0
+        self._run_episodes = 0
+        self._episode_step = 0
         #: Warn at open() when running on nominal values (calibrate turns it off).
         self.warn_nominal = True
 
@@ -462,7 +474,9 @@ class AwgOscBackend(ReservoirBackend):
                     log.error("awg-osc: could not switch the AWG output off: %s", exc)
 
     def reset(self) -> None:
-        """Start of an episode: nothing to do (no feedback loop in the experiment)."""
+        """Start of an episode: only counted (no feedback loop in the experiment)."""
+        self._run_episodes += 1
+        self._episode_step = 0
 
     # -- one step ----------------------------------------------------------------
     def encode(self, u: np.ndarray) -> tuple[np.ndarray, int]:
@@ -551,7 +565,36 @@ class AwgOscBackend(ReservoirBackend):
             st[k] += times[k]
         st["steps"] += 1
         st["clipped_samples"] += clipped
+        self._run_steps += 1
+        every = self.settings.trace_every
+        if every and self.run_path is not None and self._run_steps % every == 0:
+            self._save_trace(record, nodes, u, clipped)
+        self._episode_step += 1
         return nodes
+
+    def _save_trace(
+        self, record: np.ndarray, nodes: np.ndarray, u: np.ndarray, clipped: int
+    ) -> None:
+        """This step's record, where the preamble and nodes lay in it, and its nodes (traces/)."""
+        lay, spn, start = self.layout, self.scope_spn, self.last_start
+        first = start + lay.data_offset + spn * np.arange(self.n_nodes)
+        write_trace(
+            self.run_path,
+            self._run_steps,
+            {
+                "episode": self._run_episodes,
+                "step_in_episode": self._episode_step,
+                "record": np.asarray(record, dtype=np.float32),
+                "sample_rate_hz": self.settings.scope.sample_rate_hz,
+                "preamble": [start, start + lay.data_offset],
+                "node_windows": np.stack([first + self.guard, first + spn - self.guard], axis=1),
+                "nodes": nodes,
+                "u": np.asarray(u, dtype=np.float64),
+                "dark_volts": self.dark_volts,
+                "peak_volts": self.peak_volts,
+                "clipped_samples": clipped,
+            },
+        )
 
     def _reconnect(self) -> None:
         time.sleep(self.settings.retry_delay_s)
@@ -589,6 +632,16 @@ class AwgOscBackend(ReservoirBackend):
         return delay
 
     # -- records ------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """The RNG and the run's step and episode counts (traces continue their numbering)."""
+        return {**super().get_state(), "steps": self._run_steps, "episodes": self._run_episodes}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what ``get_state`` returned."""
+        super().set_state(state)
+        self._run_steps = int(state.get("steps", 0))
+        self._run_episodes = int(state.get("episodes", 0))
+
     def _reset_stats(self) -> None:
         self._stats: dict[str, float] = dict.fromkeys(_TIMING_KEYS, 0.0)
         self._stats.update(steps=0, clipped_samples=0, retries=0)
