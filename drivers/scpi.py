@@ -34,6 +34,7 @@ import logging
 import math
 import re
 import socket
+import struct
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -528,7 +529,8 @@ class ScpiInstrument:
         """
         res = self._session(command)
         if self._debug:
-            log.debug("%s << %s#<%d %s>", self.name, command, len(values), values.dtype)
+            size = len(values) * struct.calcsize(datatype)
+            log.debug("%s << %s#<%d values, %d bytes>", self.name, command, len(values), size)
         try:
             res.write_binary_values(command, values, datatype=datatype, is_big_endian=False)
         except _TRANSPORT_ERRORS as exc:
@@ -546,7 +548,8 @@ class ScpiInstrument:
         except _TRANSPORT_ERRORS as exc:
             raise self._transport_error(exc, repr(command)) from exc
         if self._debug:
-            log.debug("%s >> #<%d %s>", self.name, len(data), data.dtype)
+            size = len(data) * struct.calcsize(datatype)
+            log.debug("%s >> #<%d values, %d bytes>", self.name, len(data), size)
         return data
 
     # -- waits -------------------------------------------------------------
