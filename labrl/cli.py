@@ -62,6 +62,36 @@ def reports_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+# -- global options --------------------------------------------------------------
+def _print_version(value: bool) -> None:
+    if value:
+        from labrl import __version__
+
+        console.print(f"labrl {__version__}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def global_options(
+    version: Annotated[
+        bool,
+        typer.Option("--version", is_eager=True, callback=_print_version, help="print the version"),
+    ] = False,
+    log_level: Annotated[
+        str, typer.Option(help="debug | info | warning | error (debug: every SCPI command)")
+    ] = "warning",
+    log_file: Annotated[
+        Path | None, typer.Option(help="also append log lines to this file")
+    ] = None,
+) -> None:
+    from labrl.logs import configure
+
+    try:
+        configure(log_level, log_file)
+    except Error as exc:
+        raise fail(exc) from None
+
+
 # -- progress -------------------------------------------------------------------
 class EpisodeProgress:
     """Rich progress bar: episode, return, 100-episode average, epsilon, steps/s."""
