@@ -30,6 +30,8 @@ class Calibration:
         fit_rms_v: rms residual of the cos^2 fit, V.
         created_utc, awg_idn, scope_idn: provenance.
         levels, measured_v: the staircase (AWG units) and its mean response (V).
+        amplitude_vpp: AWG amplitude of the staircase, Vpp (the fit's phase per AWG unit
+            is ``pi G Vpp / (4 V_pi)``), or None where the file does not give it.
     """
 
     v_pi_v: float
@@ -45,6 +47,7 @@ class Calibration:
     scope_idn: str = ""
     levels: list[float] = field(default_factory=list)
     measured_v: list[float] = field(default_factory=list)
+    amplitude_vpp: float | None = None
 
     def save(self, path: str | Path) -> Path:
         """Write as JSON (atomically: temp file, then rename)."""
