@@ -13,7 +13,8 @@ What it measures, with the recipe's ``backend.awg_osc`` instruments and settings
    is observable), the bias point is ``phi`` (quadrature: -pi/4), the peak
    is ``A`` and the dark level ``D``.
 
-It writes the calibration file runs read (``backend.awg_osc.calibration_file``),
+It writes the calibration file runs read (``backend.awg_osc.calibration_file``)
+and beside it a figure of the transfer curve and its fit (same name, ``.png``),
 warns when the bias has drifted from quadrature by more than
 ``--bias-tolerance`` rad, and checks the result by playing a random input and
 comparing the node states with cos^2 of the intended phase.
@@ -35,6 +36,7 @@ from scipy.optimize import curve_fit
 
 from drivers.awg_osc import AwgOscBackend
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
+from drivers.calibration_figure import plot_calibration
 from drivers.waveform import find_preamble
 from labrl.errors import Error, InstrumentError
 
@@ -163,6 +165,7 @@ def run_calibration(
             scope_idn=backend.scope.idn,
             levels=[float(x) for x in s_levels],
             measured_v=[float(x) for x in volts],
+            amplitude_vpp=settings.amplitude_vpp,
         )
         # Check: the same instruments, now with this calibration.
         backend.calibration = cal
@@ -172,6 +175,7 @@ def run_calibration(
     finally:
         backend.close()
     cal.save(out)
+    figure = plot_calibration(cal, settings.amplitude_vpp, Path(out).with_suffix(".png"))
     drift = bias_drift_rad(phi)
     echo(
         f"delay:  preamble at scope sample {cal.delay_samples} (starts seen {sorted(set(starts))})"
@@ -189,7 +193,7 @@ def run_calibration(
         )
         log.warning(msg)
         echo(msg)
-    echo(f"wrote {out}")
+    echo(f"wrote {out} and {figure}")
     return cal
 
 
