@@ -356,6 +356,10 @@ def _register_core_commands() -> None:
 
     register_sweep(app)
 
+    from labrl.serve.command import register as register_serve
+
+    register_serve(app)
+
 
 _register_core_commands()
 
