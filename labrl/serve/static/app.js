@@ -109,6 +109,12 @@ function axis(label, extra) {
   return { label, labelSize: 18, size: 56, grid: { stroke: "#eef1f5" }, ticks: { stroke: "#d0d7de" }, ...extra };
 }
 
+// Episodes are whole numbers: ticks at 1, 2, 5, 10, ... apart, never at 2.5.
+const EPISODE_INCRS = [1, 2, 5, 10, 20, 25, 50, 100, 200, 250, 500, 1000, 2000, 5000, 10000, 20000, 50000];
+function episodeAxis() {
+  return axis("episode", { incrs: EPISODE_INCRS });
+}
+
 // -- pages ------------------------------------------------------------------------------------
 let page = null; // the current page: { stop() }
 
@@ -231,7 +237,7 @@ function runPage(app, id) {
         line("100-episode average", "#0b3d91", { width: 2.5 }),
         line(`solved (${threshold})`, "#8c959f", { dash: [6, 4], width: 1, show: threshold !== null }),
       ],
-      axes: [axis("episode"), axis(d.env_id && d.env_id.startsWith("MountainCar") ? "return (\u2212steps)" : "return")],
+      axes: [episodeAxis(), axis(d.env_id && d.env_id.startsWith("MountainCar") ? "return (\u2212steps)" : "return")],
     }, [[], [], [], []]);
     st.charts.explore = new Chart(explore, {
       height: 220,
@@ -241,7 +247,7 @@ function runPage(app, id) {
         line("\u03b5", "#8250df", { scale: "eps" }),
         line("steps/s", "#1a7f37", { scale: "sps" }),
       ],
-      axes: [axis("episode"), axis("\u03b5", { scale: "eps" }), axis("steps/s", { scale: "sps", side: 1, grid: { show: false } })],
+      axes: [episodeAxis(), axis("\u03b5", { scale: "eps" }), axis("steps/s", { scale: "sps", side: 1, grid: { show: false } })],
     }, [[], [], []]);
     if (d.columns.includes("step_ms")) buildAwgOsc(d);
     const details = el("div", { class: "grid" },
@@ -263,13 +269,13 @@ function runPage(app, id) {
       height: 240,
       scales: { x: { time: false } },
       series: [{ label: "episode" }, ...TIMINGS.map((k, i) => line(k.replace("_ms", ""), COLORS[i], { width: k === "step_ms" ? 2.5 : 1.3 }))],
-      axes: [axis("episode"), axis("ms")],
+      axes: [episodeAxis(), axis("ms")],
     }, [[], ...TIMINGS.map(() => [])]);
     st.charts.faults = new Chart(faults, {
       height: 240,
       scales: { x: { time: false }, pct: {}, n: { range: (u, lo, hi) => [0, Math.max(1, hi)] } },
       series: [{ label: "episode" }, line("clipped %", "#cf5f00", { scale: "pct" }), { ...dots("retries", "#d1242f", 6), scale: "n" }],
-      axes: [axis("episode"), axis("clipped samples, %", { scale: "pct" }), axis("retries", { scale: "n", side: 1, grid: { show: false } })],
+      axes: [episodeAxis(), axis("clipped samples, %", { scale: "pct" }), axis("retries", { scale: "n", side: 1, grid: { show: false } })],
     }, [[], [], []]);
     const record = el("div", { class: "chart", id: "chart-record" });
     const zoom = el("div", { class: "chart", id: "chart-record-zoom" });
