@@ -39,6 +39,21 @@ DATE_FORMAT = "%Y-%m-%dT%H:%M:%S"
 _installed: list[logging.Handler] = []
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Plain lines to whatever ``sys.stderr`` is when a record comes (a test runner swaps it)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: object) -> None:
+        """The stream is always the current sys.stderr."""
+
+
 def parse_level(text: str) -> int:
     """``debug``/``info``/``warning``/``error`` (any case) as a logging level.
 
@@ -72,7 +87,7 @@ def configure(level: str = "warning", log_file: Path | None = None) -> None:
             log_time_format="%H:%M:%S",
         )
     else:  # piped or redirected: whole lines, not wrapped to a terminal's width
-        terminal = logging.StreamHandler(sys.stderr)
+        terminal = _StderrHandler()
         terminal.setFormatter(logging.Formatter(STREAM_FORMAT))
     handlers: list[logging.Handler] = [terminal]
     if log_file is not None:
