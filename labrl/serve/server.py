@@ -80,7 +80,9 @@ class LabrlServer(ThreadingHTTPServer):
     """A ThreadingHTTPServer with the scanner, the static files and the Host rule."""
 
     daemon_threads = True
-    allow_reuse_address = False  # a port in use is an error, not shared
+    # SO_REUSEADDR lets a restart bind at once (no wait for TIME_WAIT); a port that another
+    # socket listens on still fails with "Address already in use".
+    allow_reuse_address = True
 
     def __init__(self, address: tuple[str, int], scanner: Scanner, loopback_only: bool):
         if ":" in address[0]:
