@@ -161,6 +161,8 @@ def _run(
                     d.write_meta(
                         {"seed": recipe.run.seed, "backend": backend.describe(), **(meta or {})}
                     )
+                if len(dirs) == 1:  # where a backend may keep raw records (traces/)
+                    backend.run_path = dirs[0].path
                 with progress if progress is not None else nullcontext(_ignore) as on_episode:
                     summaries = body(backend, dirs, on_episode)
             except (Exception, KeyboardInterrupt) as exc:
