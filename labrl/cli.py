@@ -448,10 +448,6 @@ def sweep(
     code = run_sweep(plan, scheduler, workers, retries, quiet, lockstep=lockstep)
     raise typer.Exit(code)
 
-    from labrl.serve.command import register as register_serve
-
-    register_serve(app)
-
 
 @app.command("sweep-plot")
 @reports_errors
@@ -474,6 +470,15 @@ def sweep_plot(
 
 
 # -- end of sweep commands ------------------------------------------------------------
+
+
+def _register_serve() -> None:
+    from labrl.serve.command import register as register_serve
+
+    register_serve(app)
+
+
+_register_serve()
 
 
 def main() -> None:

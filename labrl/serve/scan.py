@@ -262,7 +262,8 @@ class Scanner:
         best = [number(r.get("best_ma100")) for r in done]
         best = [b for b in best if b is not None]
         held = [lock_held(p) for p in lock_files(path)]
-        ended = bool(held) and all(h is False for h in held)  # .sweep.lock, nobody holds it
+        # a sweep holds DIR/.sweep.lock while it runs and removes it at its end
+        ended = all(h is False for h in held)
         quiet_s = time.time() - (mtime(path / "trials.csv") or mtime(path) or 0.0)
         if any(h is True for h in held) or (not ended and quiet_s < ACTIVE_S):
             status = "running"
