@@ -248,8 +248,11 @@ def validate(
     recipe: Annotated[Path, typer.Argument(help="recipe YAML")],
     set_: SetOpt = None,
 ) -> None:
-    """Check a recipe and print it fully resolved."""
+    """Check a recipe, build its task (without running it) and print the recipe fully resolved."""
+    from labrl.task import check_task
+
     rec = load_recipe(recipe, list(set_ or []))
+    check_task(rec)  # the checks `labrl run` and `labrl sweep` make before anything is created
     sys.stdout.write(rec.to_yaml())
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from labrl.errors import InputError
+from labrl.errors import InputError, RecipeError
 
 #: Normalisation bounds (state units) of the tasks the paper solves.
 #: CartPole: position and angle are the episode limits (2.4, 12 degrees); the
@@ -37,6 +37,7 @@ def observation_bounds(
     space_high: np.ndarray,
     recipe_low: list[float] | None = None,
     recipe_high: list[float] | None = None,
+    source: str = "<recipe>",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bounds that map each observation element to [-1, 1].
 
@@ -45,17 +46,20 @@ def observation_bounds(
     it is finite.
 
     Raises:
-        InputError: a bound is unknown (unbounded space, no recipe bounds) or
-            the recipe's bounds do not match the observation's size.
+        RecipeError: (naming ``source`` and ``env.obs_low``) a bound is unknown
+            (unbounded space, no recipe bounds), not finite, not above its low
+            bound, or the recipe's bounds do not match the observation's size.
     """
     n = int(np.prod(np.shape(space_low)))
     if recipe_low is not None:
         low, high = np.asarray(recipe_low, float), np.asarray(recipe_high, float)
-        if low.size != n:
-            raise InputError(
-                f"env.obs_low/obs_high: {env_id} has {n} observation elements, "
-                f"the recipe gives {low.size} bounds"
+        if low.size != n or high.size != n:
+            raise RecipeError(
+                source,
+                "env.obs_low",
+                f"{env_id} has {n} observation elements, the recipe gives {low.size} bounds",
             )
+        _check_ranges(source, "env.obs_low", low, high, "the recipe's")
         return low, high
     family = task_family(env_id)
     if family in TASK_BOUNDS:
@@ -66,11 +70,28 @@ def observation_bounds(
     high = np.asarray(space_high, float).ravel()
     unbounded = np.flatnonzero(~(np.isfinite(low) & np.isfinite(high)))
     if unbounded.size:
-        raise InputError(
-            f"env.obs_low/obs_high: {env_id} has unbounded observation elements "
-            f"{unbounded.tolist()}; give normalisation bounds in the recipe"
+        raise RecipeError(
+            source,
+            "env.obs_low",
+            f"{env_id} has unbounded observation elements {unbounded.tolist()}; "
+            "give normalisation bounds in the recipe (env.obs_low, env.obs_high)",
         )
+    _check_ranges(source, "env.obs_low", low, high, f"{env_id}'s observation space")
     return low, high
+
+
+def _check_ranges(source: str, key: str, low: np.ndarray, high: np.ndarray, whose: str) -> None:
+    """Refuse bounds that are not finite or whose high is not above their low (a zero
+    range would divide by zero in the normalisation)."""
+    bad = np.flatnonzero(~(np.isfinite(low) & np.isfinite(high) & (high > low)))
+    if bad.size:
+        i = int(bad[0])
+        raise RecipeError(
+            source,
+            key,
+            f"{whose} bounds of element {i} must be finite with high > low, "
+            f"got low {low[i]:g}, high {high[i]:g}",
+        )
 
 
 def make_mask(n_state: int, n_nodes: int, seed: int) -> np.ndarray:
