@@ -22,7 +22,7 @@ from labrl.loop import make_backend, summary_of
 from labrl.plots import plot_rewards
 from labrl.recipe import Recipe
 from labrl.runs import RunDirectory
-from labrl.task import make_env, reward_threshold
+from labrl.task import check_task, reward_threshold
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 
@@ -97,7 +97,7 @@ def run_with_cleanup(
     what ``progress`` (a context giving the per-episode callback) shows; the
     caller reports the outcome.
     """
-    make_env(recipe).close()  # a bad task id or space is an input error: fail before anything
+    check_task(recipe)  # bad task arguments, bounds or memory are input errors: fail first
     backend = make_backend(recipe)
     status, code, message, summary = "completed", 0, None, None
     with sigterm_as_interrupt():
