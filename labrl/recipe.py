@@ -48,6 +48,7 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -88,22 +89,31 @@ class EnvSection(Section):
         None, description="normalisation lower bounds per observation element (state units)"
     )
     obs_high: list[float] | None = Field(
-        None, description="normalisation upper bounds per observation element (state units)"
+        None,
+        validate_default=True,
+        description="normalisation upper bounds per observation element (state units)",
     )
 
-    @model_validator(mode="after")
-    def _bounds_pair(self) -> EnvSection:
-        if (self.obs_low is None) != (self.obs_high is None):
+    @field_validator("obs_high")
+    @classmethod
+    def _bounds_pair(cls, high: list[float] | None, info: ValidationInfo) -> list[float] | None:
+        if "obs_low" not in info.data:  # obs_low itself failed; its error is reported
+            return high
+        low = info.data["obs_low"]
+        if (low is None) != (high is None):
             raise ValueError("obs_low and obs_high must be given together")
-        if self.obs_low is not None:
-            if len(self.obs_low) != len(self.obs_high):
-                raise ValueError("obs_low and obs_high must have the same length")
-            for lo, hi in zip(self.obs_low, self.obs_high, strict=True):
+        if low is not None:
+            if len(low) != len(high):
+                raise ValueError(
+                    f"obs_low and obs_high must have the same length ({len(low)} and {len(high)})"
+                )
+            for i, (lo, hi) in enumerate(zip(low, high, strict=True)):
                 if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
                     raise ValueError(
-                        f"each bound pair must be finite with high > low, got [{lo}, {hi}]"
+                        f"each bound pair must be finite with high > low; element {i} has "
+                        f"low {lo:g}, high {hi:g}"
                     )
-        return self
+        return high
 
 
 class ReservoirSection(Section):
@@ -301,9 +311,11 @@ def _dotted(path: tuple[Any, ...]) -> str:
 def _describe_error(err: dict[str, Any]) -> tuple[str, str]:
     key = _dotted(err["loc"])
     msg = err["msg"]
+    if err["type"] == "value_error" and "error" in err.get("ctx", {}):
+        msg = str(err["ctx"]["error"])  # a validator's own words, without "Value error, "
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
-    elif "input" in err and err["type"] not in {"missing"}:
+    elif "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict):
         shown = repr(err["input"])
         if len(shown) > 60:
             shown = shown[:57] + "..."
@@ -313,7 +325,21 @@ def _describe_error(err: dict[str, Any]) -> tuple[str, str]:
 
 # -- YAML ------------------------------------------------------------------------
 class RecipeLoader(yaml.SafeLoader):
-    """PyYAML's SafeLoader that also reads ``1e-5`` and ``4E4`` as floats (YAML 1.2)."""
+    """PyYAML's SafeLoader that also reads ``1e-5`` and ``4E4`` as floats (YAML 1.2), and
+    reports a scalar its tag's constructor refuses (``2024-13-45``, ``!!int x``) with its
+    line as a YAML error."""
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, TypeError, AttributeError, OverflowError) as exc:
+            shown = (
+                _printable(repr(node.value), 40) if isinstance(node, yaml.ScalarNode) else "a value"
+            )
+            tag = node.tag.replace("tag:yaml.org,2002:", "!!")
+            raise yaml.constructor.ConstructorError(
+                None, None, f"cannot read {shown} as {tag} ({exc})", node.start_mark
+            ) from None
 
 
 RecipeLoader.add_implicit_resolver(
@@ -416,17 +442,17 @@ def _check_graph(root: yaml.Node, source: str, prefix: tuple[str, ...]) -> None:
                     todo.append((v, path))
                     continue
                 if not isinstance(k, yaml.ScalarNode) or k.tag != _STR_TAG:
-                    shown = repr(k.value) if isinstance(k, yaml.ScalarNode) else "a collection"
+                    shown = f"the key {k.value!r}" if isinstance(k, yaml.ScalarNode) else "a key"
                     raise recipe_error(
                         source,
                         _dotted(path),
-                        f"the key {shown} at line {line} is not text; quote it if a name is meant",
+                        f"{shown} at line {line} is not text; quote it if a name is meant",
                     )
                 if k.value in lines:
+                    first = lines[k.value]
+                    where = f"line {line}, twice" if first == line else f"lines {first} and {line}"
                     raise recipe_error(
-                        source,
-                        _dotted((*path, k.value)),
-                        f"duplicate key (lines {lines[k.value]} and {line})",
+                        source, _dotted((*path, k.value)), f"duplicate key ({where})"
                     )
                 lines[k.value] = line
                 todo.append((v, (*path, k.value)))
@@ -454,9 +480,6 @@ def parse_yaml(text: str, source: str, prefix: tuple[str, ...] = ()) -> Any:
         raise recipe_error(source, key, _yaml_problem(exc)) from None
     except RecursionError:  # the budgets above keep PyYAML's recursion shallow; never reached
         raise recipe_error(source, key, f"nesting deeper than {MAX_DEPTH} levels") from None
-    except (ValueError, TypeError, AttributeError, OverflowError) as exc:
-        # a scalar its tag's constructor refuses: 2024-13-45, !!int x, 10**5000
-        raise recipe_error(source, key, f"a value cannot be read: {exc}") from None
 
 
 def read_recipe_file(path: str | Path) -> dict[str, Any]:

@@ -78,3 +78,21 @@ def test_null_mask_seed_draws_one_mask_per_run_seed():
     fixed = [mask("reservoir.mask_seed=3", f"run.seed={s}") for s in (0, 1)]
     assert np.array_equal(fixed[0], fixed[1])
     assert np.array_equal(fixed[0], make_mask(fixed[0].shape[0] - 1, fixed[0].shape[1], 3))
+
+
+def test_bound_errors_name_the_source_and_key():
+    from labrl.errors import RecipeError
+
+    with pytest.raises(RecipeError) as e:
+        observation_bounds("X-v0", [0, 0], [1, 1], [0.0], [1.0], source="lab.yaml")
+    assert (e.value.source, e.value.key) == ("lab.yaml", "env.obs_low")
+    with pytest.raises(RecipeError, match=r"recipe's bounds of element 1 must be finite"):
+        observation_bounds("X-v0", [0, 0], [1, 1], [0.0, 0.0], [1.0, float("nan")])
+    with pytest.raises(RecipeError, match=r"element 0 must be finite with high > low"):
+        observation_bounds("X-v0", [0, 0], [1, 1], [2.0, 0.0], [1.0, 1.0])
+
+
+def test_a_space_element_without_range_is_refused():
+    """low == high in the observation space would divide by zero in the normalisation."""
+    with pytest.raises(InputError, match=r"X-v0's observation space bounds of element 1"):
+        observation_bounds("X-v0", [0.0, 3.0], [1.0, 3.0])

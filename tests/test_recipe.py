@@ -119,3 +119,175 @@ def test_cli_validate_prints_resolved_recipe(tmp_path):
     resolved = yaml.safe_load(res.stdout)
     assert resolved["agent"]["alpha"] == 1e-5 and resolved["agent"]["gamma"] == 0.995
     assert resolved["backend"]["sim"]["noise_std"] == 0.02
+
+
+# -- what every section refuses alike (issue 14, item 5) ------------------------------
+def test_exponent_floats_read_as_yaml_1_2_does(tmp_path):
+    r = load_recipe(write(tmp_path, "agent: {alpha: 4e-4, weight_init: 1E-1}\n"))
+    assert r.agent.alpha == 4e-4 and r.agent.weight_init == 0.1
+    assert load_recipe(None, ["agent.alpha=1e-5"]).agent.alpha == 1e-5
+
+
+def test_aliases_and_merge_keys_within_budget_are_valid(tmp_path):
+    r = load_recipe(write(tmp_path, "reservoir: {input_bias: &b 0.5}\nagent: {epsilon_min: *b}\n"))
+    assert r.reservoir.input_bias == r.agent.epsilon_min == 0.5
+    text = "backend:\n  sim: {<<: {noise_std: 0.0, adc_bits: 4}, noise_std: 0.1}\n"
+    s = load_recipe(write(tmp_path, text)).backend_settings()
+    assert (s.noise_std, s.adc_bits) == (0.1, 4)  # an explicit key overrides a merged one
+    assert (
+        load_recipe(write(tmp_path, "backend: {sim: null}\n")).backend_settings().noise_std == 0.02
+    )
+
+
+def test_nesting_budget_is_exact(tmp_path):
+    from labrl.recipe import MAX_DEPTH
+
+    def nested(levels: int) -> Path:  # root, env and kwargs are 3 levels
+        inner = "[" * (levels - 3) + "1" + "]" * (levels - 3)
+        return write(tmp_path, f"env:\n  kwargs:\n    a: {inner}\n")
+
+    assert load_recipe(nested(MAX_DEPTH)).env.kwargs["a"]
+    with pytest.raises(RecipeError, match=f"nesting deeper than {MAX_DEPTH} levels"):
+        load_recipe(nested(MAX_DEPTH + 1))
+
+
+def test_alias_bomb_is_refused_fast_from_the_node_graph(tmp_path):
+    import resource
+    import time
+
+    lines = ["a0: &a0 [lol, lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, 12)]
+    p = write(tmp_path, "env:\n  kwargs:\n" + "".join(f"    {ln}\n" for ln in lines))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.monotonic()
+    with pytest.raises(RecipeError, match="more than 100000 values once aliases are expanded"):
+        load_recipe(p)  # 10**12 values if expanded
+    assert time.monotonic() - t0 < 5
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100 * 1024  # KiB
+
+
+def test_duplicate_keys_at_any_depth_name_the_key_and_lines(tmp_path):
+    with pytest.raises(RecipeError) as e:
+        load_recipe(write(tmp_path, "env:\n  kwargs:\n    x: 1\n    x: 2\n"))
+    assert str(e.value).endswith("env.kwargs.x: duplicate key (lines 3 and 4)")
+    with pytest.raises(RecipeError, match=r"--set env\.kwargs: env\.kwargs\.a: duplicate key"):
+        load_recipe(None, ["env.kwargs={a: 1, a: 2}"])
+
+
+def test_keys_must_be_text(tmp_path):
+    with pytest.raises(RecipeError, match=r"the key '1' at line 1 is not text"):
+        load_recipe(write(tmp_path, "1: x\n"))
+    with pytest.raises(RecipeError, match=r"the key True is not text"):
+        validate_recipe({True: {}}, "<test>")
+
+
+@pytest.mark.parametrize(
+    ("item", "ok"),
+    [
+        ("run.state_interval_s=1e100", True),
+        ("run.state_interval_s=1e101", False),
+        ("run.state_interval_s=1e-100", True),
+        ("run.state_interval_s=1e-101", False),
+        ("run.state_interval_s=0.0", True),
+        ("run.state_interval_s=.nan", False),
+        (f"run.seed={2**63 - 1}", True),
+        (f"run.seed={2**63}", False),
+    ],
+)
+def test_number_limits_are_exact(item: str, ok: bool):
+    if ok:
+        load_recipe(None, [item])
+    else:
+        with pytest.raises(RecipeError, match=f"--set {item.split('=')[0]}: "):
+            load_recipe(None, [item])
+
+
+@pytest.mark.parametrize(
+    ("item", "words"),
+    [
+        ("agent.memory=true", "valid integer"),
+        ("agent.memory='4000'", "valid integer"),
+        ("agent.memory=4000.0", "valid integer"),
+        ("agent.alpha='1e-4'", "valid number"),
+        ("agent.bootstrap_truncated=1", "valid boolean"),
+        ("agent.bootstrap_truncated='true'", "valid boolean"),
+        ("backend.sim.adc_bits=false", "valid integer"),
+        ("backend.dde.gain=yes", "valid number"),
+        ("backend.awg_osc.retries='3'", "valid integer"),
+    ],
+)
+def test_strict_types_in_every_section(item: str, words: str):
+    key = item.split("=")[0]
+    with pytest.raises(RecipeError, match=rf"--set {key}: {key}: Input should be a {words}"):
+        load_recipe(None, [item])
+
+
+def test_name_is_one_printable_line_of_bounded_length():
+    with pytest.raises(RecipeError, match="control characters"):
+        load_recipe(None, ['name="a\\nb"'])
+    with pytest.raises(RecipeError, match="at most 100 characters"):
+        load_recipe(None, [f"name={'x' * 101}"])
+
+
+def test_messages_are_one_line_whatever_the_key(tmp_path):
+    with pytest.raises(RecipeError) as e:
+        load_recipe(write(tmp_path, 'agent: {"al\\npha\\u2028": 1}\n'))
+    assert str(e.value).endswith("agent.al\\npha\\u2028: unknown key")
+
+
+def test_files_that_are_not_regular_are_refused_without_blocking(tmp_path, monkeypatch):
+    import os
+
+    import labrl.recipe as recipe_module
+
+    fifo = tmp_path / "pipe.yaml"
+    os.mkfifo(fifo)
+    with pytest.raises(RecipeError, match="a FIFO, not a recipe file"):
+        load_recipe(fifo)
+    # Swapped for a FIFO between the stat and the open: the non-blocking open returns
+    # at once and the stat of what was opened refuses it.
+    regular = write(tmp_path, "agent: {}\n")
+    real_stat = os.stat
+    monkeypatch.setattr(
+        recipe_module.os, "stat", lambda p, *a, **k: real_stat(regular if p == fifo else p)
+    )
+    with pytest.raises(RecipeError, match="a FIFO, not a recipe file"):
+        load_recipe(fifo)
+
+
+def test_oversized_and_undecodable_files(tmp_path):
+    from labrl.recipe import MAX_RECIPE_BYTES
+
+    p = tmp_path / "big.yaml"
+    p.write_text("#" * MAX_RECIPE_BYTES + "\n")
+    with pytest.raises(RecipeError, match=r"big\.yaml: recipe is 1048577 bytes; at most"):
+        load_recipe(p)
+    p.write_bytes(b"name: caf\xe9\n")
+    with pytest.raises(RecipeError, match=r"not UTF-8 text \(byte 9\)"):
+        load_recipe(p)
+
+
+def test_memory_estimate_is_the_replay_banks_size(monkeypatch):
+    import labrl.recipe as recipe_module
+    from labrl.recipe import check_memory, memory_estimate_bytes
+    from labrl.replay import ReplayBank
+
+    r = load_recipe(None, ["agent.memory=300", "agent.batch=32", "reservoir.nodes=7"])
+    bank = ReplayBank(3, 300, 7)
+    held = sum(a.nbytes for a in (bank.v, bank.v_next, bank.action, bank.reward, bank.terminated))
+    assert memory_estimate_bytes(r, trials=3) == held
+    monkeypatch.setattr(recipe_module, "available_memory_bytes", lambda: held)
+    check_memory(r, trials=3)
+    with pytest.raises(RecipeError) as e:
+        check_memory(r, trials=4)
+    assert str(e.value) == (
+        "--set agent.memory: agent.memory: the replay memory needs 0.0 GiB (300 transitions "
+        "x 7 nodes for 4 trials run together); 0.0 GiB is available"
+    )
+
+
+def test_available_memory_is_known_on_linux():
+    from labrl.recipe import available_memory_bytes
+
+    have = available_memory_bytes()
+    assert have is not None and have > 0
