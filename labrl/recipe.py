@@ -271,7 +271,7 @@ class Recipe(Section):
 
     def to_yaml(self) -> str:
         """The fully resolved recipe as YAML (what ``recipe.yaml`` stores)."""
-        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+        return yaml.dump(self.to_dict(), Dumper=RecipeDumper, sort_keys=False)
 
 
 #: The packaged default: CartPole-v0 on ``sim`` with the experiment's drive.
@@ -342,11 +342,16 @@ class RecipeLoader(yaml.SafeLoader):
             ) from None
 
 
-RecipeLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."),
-)
+class RecipeDumper(yaml.SafeDumper):
+    """PyYAML's SafeDumper that quotes text RecipeLoader would read as a float (``'1e5'``)."""
+
+
+for _cls in (RecipeLoader, RecipeDumper):
+    _cls.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"),
+        list("-+0123456789."),
+    )
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
 _STR_TAG = "tag:yaml.org,2002:str"

@@ -291,3 +291,11 @@ def test_available_memory_is_known_on_linux():
 
     have = available_memory_bytes()
     assert have is not None and have > 0
+
+
+def test_text_that_reads_as_a_float_round_trips_quoted(tmp_path):
+    """recipe.yaml must load again as it was: the text '1e5' is written quoted."""
+    r = load_recipe(None, ["name='1e5'"])
+    p = write(tmp_path, r.to_yaml())
+    assert "name: '1e5'" in p.read_text()
+    assert load_recipe(p).name == "1e5"
