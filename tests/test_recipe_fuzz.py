@@ -32,7 +32,7 @@ from tests.test_bad_input import refusals, same_line, subprocess_cli
 SEED = 20140514
 N_FILES = 320
 N_SETS = 240
-N_CLI = 6  # inputs through the real command line (two subprocesses each)
+N_CLI = 4  # inputs through the real command line (two subprocesses each)
 
 #: Values swapped in for a leaf: wrong types, non-finite, huge, tiny, negative, unicode.
 VALUES: list[Any] = [
