@@ -35,7 +35,7 @@ from labrl.loop import make_backend, summary_of
 from labrl.plots import plot_rewards
 from labrl.recipe import Recipe
 from labrl.runs import RunDirectory, storage_error
-from labrl.task import make_env, reward_threshold
+from labrl.task import check_task, reward_threshold
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 TrialEpisodeCallback = Callable[[int, dict[str, Any]], None]
@@ -138,7 +138,7 @@ def _run(
     ``run_dirs`` are locked before the backend opens; with ``run_dirs`` None,
     ``create()`` makes the one run directory once the backend is open.
     """
-    make_env(recipes[0]).close()  # a bad task id or space is an input error: fail before anything
+    check_task(recipes[0], trials=len(recipes))  # bad task, bounds or memory: fail first
     if len(recipes) == 1:
         backend = make_backend(recipes[0])
     else:
