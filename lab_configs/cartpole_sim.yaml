@@ -1,5 +1,5 @@
 # CartPole-v0 on the simulated no-feedback MZM extreme learning machine:
-# the experiment of Fig. 3b (PAPER_NOTES.md). This is also the packaged
+# the experiment of Fig. 3b (docs/training.md). This is also the packaged
 # default that `labrl run` uses with no recipe.
 name: cartpole-sim
 env:
@@ -10,7 +10,7 @@ reservoir:
   nodes: 600
   node_interval_ns: 0.4
   # the experiment's mu 0.50, b 0.40 (AWG-normalised units) in the model's
-  # units: x2.37 (0.30 Vpp, 30 dB, V_pi 4 V; PAPER_NOTES.md, "Units")
+  # units: x2.37 (0.30 Vpp, 30 dB, V_pi 4 V; docs/training.md, units of mu and b)
   input_scale: 1.18
   input_bias: 0.95
 backend:

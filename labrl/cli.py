@@ -1,4 +1,4 @@
-"""The ``labrl`` command line (DESIGN.md, "Command line").
+"""The ``labrl`` command line (docs/design.md, "Command line").
 
 Exit codes: 0 done, 1 runtime failure (instrument lost, diverged, a full
 disk, a run or instrument owned by another process), 2 bad input (recipe,

@@ -1,7 +1,7 @@
 """The single error hierarchy of labrl.
 
 Every error the command line reports without a traceback derives from
-:class:`Error`. Its ``exit_code`` is what ``labrl`` exits with (DESIGN.md:
+:class:`Error`. Its ``exit_code`` is what ``labrl`` exits with (docs/design.md:
 1 runtime failure, 2 bad input).
 """
 

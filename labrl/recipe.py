@@ -1,7 +1,7 @@
 """Lab recipes: the YAML schema, loading, ``--set`` overrides and validation.
 
 A recipe has the sections ``name``, ``env``, ``reservoir``, ``backend``,
-``agent``, ``run`` and ``safety`` (DESIGN.md, "Recipe"). Every key has a
+``agent``, ``run`` and ``safety`` (docs/design.md, "Recipe"). Every key has a
 default, so a recipe lists only what differs. Unknown keys, wrong types and
 out-of-range values raise :class:`~labrl.errors.RecipeError` naming the file,
 the dotted key and what was expected, before anything runs.

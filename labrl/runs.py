@@ -1,4 +1,4 @@
-"""The run directory (DESIGN.md, "Run directory"): records, checkpoints, resume.
+"""The run directory (docs/design.md, "Run directory"): records, checkpoints, resume.
 
 ::
 

@@ -1,4 +1,4 @@
-"""Captured instrument records in a run directory (DESIGN.md, "Run directory": ``traces/``).
+"""Captured instrument records in a run directory (docs/design.md, "Run directory": ``traces/``).
 
 A backend that measures something may keep what it saw at a step, so a lab
 can look back at it: one compressed numpy archive per kept step,

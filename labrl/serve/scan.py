@@ -1,6 +1,6 @@
 """Runs and sweeps under ``labrl serve``'s DIR: the index, a run's page, a sweep's page.
 
-A run directory (DESIGN.md, "Run directory") is recognised by its
+A run directory (docs/design.md, "Run directory") is recognised by its
 ``recipe.yaml``, a sweep folder by its ``trials.csv`` or ``sweep.json``
 (:mod:`labrl.sweep`); a sweep's trials are shown on its page, not in the
 index. Everything here only reads, through :mod:`labrl.serve.files`, which

@@ -5,7 +5,7 @@
     DIR/
       sweep.json                     the command: recipe, grid, seeds, overrides, task threshold
       trials.csv                     one row per finished trial, appended and flushed
-      trials/<point-id>-seed<S>/     the trial's run directory (DESIGN.md, "Run directory")
+      trials/<point-id>-seed<S>/     the trial's run directory (docs/design.md, "Run directory")
       sweep.png                      best 100-episode average against the first grid key
 
 A row is built in one place, :func:`trial_row`, from the trial's summary.json.

@@ -24,7 +24,7 @@ from labrl.sweep.plan import TrialSpec
 
 #: What :func:`prepare_run_dir` found in a trial's directory.
 DONE, RESUME, START = "done", "resume", "start"
-#: Exit codes of a trial by its summary status (DESIGN.md, "Command line").
+#: Exit codes of a trial by its summary status (docs/design.md, "Command line").
 _CODES = {"completed": 0, "interrupted": 130}
 
 
