@@ -93,7 +93,9 @@ def quantise(x: np.ndarray, bits: int, low: float, high: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class OpticalChain:
-    """The experiment's chain from AWG volts to detector volts (docs/training.md; the paper's Fig. 2b).
+    """The experiment's chain from AWG volts to detector volts (the paper's Fig. 2b).
+
+    See docs/training.md for the experiment's settings.
 
     Attributes:
         amplifier_gain_db: electrical gain between AWG and MZM, dB (about 30).
