@@ -47,6 +47,18 @@ recipe's ``safety.max_awg_vpp`` (passed in the validation context), so
 ``labrl validate`` refuses what the instrument would; ``open()`` checks the
 amplitude again before anything is sent.
 
+Traces. With ``trace_every: N`` every N-th one-trial step's scope record,
+where the preamble and each node's averaged samples lie in it, and the node
+states go to ``traces/`` in the run directory (:mod:`labrl.traces`).
+
+Many trials per round trip. :meth:`AwgOscBackend.respond_batch` plays B
+inputs as consecutive segments of one waveform, a guard of zero between
+them long enough for the detector to settle (measured, see
+:meth:`AwgOscBackend.measure_step_response`), with one upload, one trigger
+and one capture (docs/instrument_timing.md). B is limited by
+``max_trials``, the AWG's longest waveform and the scope's longest record,
+checked before anything is played.
+
 Faults. A timeout or a lost connection during a step is retried up to
 ``retries`` times (close, reconnect, reconfigure, repeat the step); then
 :class:`labrl.errors.InstrumentError`. An error either instrument reports
@@ -91,6 +103,7 @@ from drivers.waveform import (
 )
 from labrl.backend import ReservoirBackend
 from labrl.errors import InputError, InstrumentError, SafetyError
+from labrl.traces import write_trace
 
 log = logging.getLogger(__name__)
 
@@ -227,6 +240,9 @@ class AwgOscSettings(_Section):
     settle_repeats: int = Field(
         8, ge=2, le=1000, description="captures averaged to measure the step response"
     )
+    trace_every: int = Field(
+        0, ge=0, description="keep every N-th step's record and nodes in traces/ (0: off)"
+    )
 
     @field_validator("amplitude_vpp")
     @classmethod
@@ -333,6 +349,10 @@ class AwgOscBackend(ReservoirBackend):
         self._reset_stats()
         self.last_record: np.ndarray | None = None
         self.last_start: int | None = None
+        # Step and episode counts of the run, for traces/ (kept in get_state for --resume).
+        self._run_steps = 0
+        self._run_episodes = 0
+        self._episode_step = 0
         #: Warn at open() when running on nominal values (calibrate turns it off).
         self.warn_nominal = True
 
@@ -735,7 +755,9 @@ class AwgOscBackend(ReservoirBackend):
                     inst.close()
 
     def reset(self, trials: Any = None) -> None:
-        """Start of an episode: nothing to do (no feedback loop in the experiment)."""
+        """Start of an episode: only counted (no feedback loop in the experiment)."""
+        self._run_episodes += 1
+        self._episode_step = 0
 
     # -- one step ----------------------------------------------------------------
     def encode(self, u: np.ndarray) -> tuple[np.ndarray, int]:
@@ -823,7 +845,7 @@ class AwgOscBackend(ReservoirBackend):
             raise InstrumentError("awg-osc: respond() before open()")
         t_start = time.perf_counter()
         data, clipped = self.encode(u)
-        return self._round_trip(data, clipped, 1, t_start)
+        return self._round_trip(data, clipped, np.asarray(u)[None], t_start)[0]
 
     def respond_batch(self, U: np.ndarray, active: Any = None) -> np.ndarray:
         """Node states ``(B, N)`` for B inputs ``(B, N)`` in one round trip.
@@ -851,15 +873,18 @@ class AwgOscBackend(ReservoirBackend):
         self.ensure_capacity(int(rows.size))
         t_start = time.perf_counter()
         data, clipped = self.encode_batch(U[rows])
-        out[rows] = self._round_trip(data, clipped, int(rows.size), t_start).reshape(
-            rows.size, self.n_nodes
-        )
+        out[rows] = self._round_trip(data, clipped, U[rows], t_start)
         return out
 
     def _round_trip(
-        self, data: np.ndarray, clipped: int, segments: int, t_start: float
+        self, data: np.ndarray, clipped: int, inputs: np.ndarray, t_start: float
     ) -> np.ndarray:
-        """Play ``data`` (segments 0..k-1), capture, extract; retried after a lost link."""
+        """Play ``data`` (the k ``inputs``' segments), capture, extract ``(k, N)``; retried.
+
+        A timeout or lost link is retried after a reconnect; a one-trial step
+        is kept in traces/ every ``trace_every`` steps.
+        """
+        segments = inputs.shape[0]
         times: dict[str, float] = {}
         reconnect_failure: Exception | None = None
         for attempt in range(self.settings.retries + 1):
@@ -877,7 +902,7 @@ class AwgOscBackend(ReservoirBackend):
                 log.warning("awg-osc: %s; reconnecting (retry %d)", exc, attempt + 1)
                 reconnect_failure = self._reconnect()
         t_ex = time.perf_counter()
-        nodes = self.nodes_from_record(record, segments)
+        nodes = self.nodes_from_record(record, segments).reshape(segments, self.n_nodes)
         t_end = time.perf_counter()
         self.last_record = record
         times["extract_ms"] = (t_end - t_ex) * 1e3
@@ -887,7 +912,36 @@ class AwgOscBackend(ReservoirBackend):
             st[k] += times[k]
         st["steps"] += 1
         st["clipped_samples"] += clipped
+        self._run_steps += 1
+        every = self.settings.trace_every
+        if every and segments == 1 and self.run_path is not None and self._run_steps % every == 0:
+            self._save_trace(record, nodes[0], inputs[0], clipped)
+        self._episode_step += 1
         return nodes
+
+    def _save_trace(
+        self, record: np.ndarray, nodes: np.ndarray, u: np.ndarray, clipped: int
+    ) -> None:
+        """This step's record, where the preamble and nodes lay in it, and its nodes (traces/)."""
+        lay, spn, start = self.layout, self.scope_spn, self.last_start
+        first = start + lay.data_offset + spn * np.arange(self.n_nodes)
+        write_trace(
+            self.run_path,
+            self._run_steps,
+            {
+                "episode": self._run_episodes,
+                "step_in_episode": self._episode_step,
+                "record": np.asarray(record, dtype=np.float32),
+                "sample_rate_hz": self.settings.scope.sample_rate_hz,
+                "preamble": [start, start + lay.data_offset],
+                "node_windows": np.stack([first + self.guard, first + spn - self.guard], axis=1),
+                "nodes": nodes,
+                "u": np.asarray(u, dtype=np.float64),
+                "dark_volts": self.dark_volts,
+                "peak_volts": self.peak_volts,
+                "clipped_samples": clipped,
+            },
+        )
 
     def _reconnect(self) -> Exception | None:
         """Fresh sessions, reconfigured; the timeout or lost link that stopped it, if any."""
@@ -928,6 +982,16 @@ class AwgOscBackend(ReservoirBackend):
         return delay
 
     # -- records ------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """The RNG and the run's step and episode counts (traces continue their numbering)."""
+        return {**super().get_state(), "steps": self._run_steps, "episodes": self._run_episodes}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what ``get_state`` returned."""
+        super().set_state(state)
+        self._run_steps = int(state.get("steps", 0))
+        self._run_episodes = int(state.get("episodes", 0))
+
     def _reset_stats(self) -> None:
         self._stats: dict[str, float] = dict.fromkeys(_TIMING_KEYS, 0.0)
         self._stats.update(steps=0, clipped_samples=0, retries=0)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import abc
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -62,6 +63,9 @@ class ReservoirBackend(abc.ABC):
     Settings: ClassVar[type[BaseModel]] = NoSettings
     #: False for instruments: the same input does not give the same nodes.
     deterministic: ClassVar[bool] = True
+    #: The run directory, set by the run lifecycle once it exists (None outside a run);
+    #: a backend may keep raw records there (awg-osc: traces/).
+    run_path: Path | None = None
 
     def __init__(self, recipe: Recipe, settings: BaseModel, rng: np.random.Generator):
         self.recipe = recipe
@@ -75,6 +79,15 @@ class ReservoirBackend(abc.ABC):
         return cls(recipe, recipe.backend_settings(cls.name), rng)
 
     # -- lifecycle -------------------------------------------------------
+    def resources(self) -> list[str]:
+        """The instruments this backend drives, as VISA resource strings (none by default).
+
+        The run lifecycle locks each one (``labrl.locks.resource_lock``) before
+        :meth:`open`, so a second run on the same instrument is refused before
+        anything is sent. Known from the settings alone: called before ``open``.
+        """
+        return []
+
     def open(self) -> None:  # noqa: B027 - optional hook
         """Connect or allocate. Idempotent."""
 

@@ -1,9 +1,11 @@
-"""The ``labrl`` command line (DESIGN.md, "Command line").
+"""The ``labrl`` command line (docs/design.md, "Command line").
 
-Exit codes: 0 done, 1 runtime failure (instrument lost, diverged), 2 bad
-input (recipe, arguments), 130 interrupted (Ctrl-C or SIGTERM). Commands of
-other packages (``emulate``, ``calibrate``) come in through the entry-point
-group ``labrl.commands``: each entry is ``register(app: typer.Typer)``.
+Exit codes: 0 done, 1 runtime failure (instrument lost, diverged, a full
+disk, a run or instrument owned by another process), 2 bad input (recipe,
+arguments), 130 interrupted (Ctrl-C or SIGTERM). Every error is one plain
+line on stderr, ``labrl: error: ...`` (no markup: brackets are kept).
+Commands of other packages (``emulate``, ``calibrate``) come in through the
+entry-point group ``labrl.commands``: each entry is ``register(app: typer.Typer)``.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from typing import Annotated, Any, TypeVar
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.text import Text
 
 from labrl.backend import ReservoirBackend
 from labrl.errors import Error, InputError
-from labrl.lifecycle import run_with_cleanup
+from labrl.lifecycle import Outcome, finish_run, run_with_cleanup
 from labrl.recipe import Recipe, load_recipe
+from labrl.runs import RunDirectory
 
 COMMAND_GROUP = "labrl.commands"
 
@@ -40,9 +44,17 @@ console = Console()
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def say(console: Console, text: str, prefix: str = "") -> None:
+    """Print ``prefix`` (bold red) and ``text`` as one plain line: no markup, no emoji codes,
+    so ``pip install 'labrl[sweep]'`` keeps its ``[sweep]``."""
+    line = Text(prefix, style="bold red") if prefix else Text()
+    line.append(" ".join(str(text).splitlines()))
+    console.print(line, highlight=False, soft_wrap=True)
+
+
 def fail(exc: Error) -> typer.Exit:
     """Print ``exc`` as one line on stderr and return the Exit to raise."""
-    err_console.print(f"[bold red]labrl: error:[/] {exc}", highlight=False, soft_wrap=True)
+    say(err_console, str(exc), "labrl: error: ")
     return typer.Exit(exc.exit_code)
 
 
@@ -56,10 +68,40 @@ def reports_errors(fn: F) -> F:
         except Error as exc:
             raise fail(exc) from None
         except KeyboardInterrupt:
-            err_console.print("labrl: interrupted")
+            say(err_console, "interrupted", "labrl: ")
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+# -- global options --------------------------------------------------------------
+def _print_version(value: bool) -> None:
+    if value:
+        from labrl import __version__
+
+        console.print(f"labrl {__version__}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def global_options(
+    version: Annotated[
+        bool,
+        typer.Option("--version", is_eager=True, callback=_print_version, help="print the version"),
+    ] = False,
+    log_level: Annotated[
+        str, typer.Option(help="debug | info | warning | error (debug: every SCPI command)")
+    ] = "warning",
+    log_file: Annotated[
+        Path | None, typer.Option(help="also append log lines to this file")
+    ] = None,
+) -> None:
+    from labrl.logs import configure
+
+    try:
+        configure(log_level, log_file)
+    except Error as exc:
+        raise fail(exc) from None
 
 
 # -- progress -------------------------------------------------------------------
@@ -115,24 +157,33 @@ def execute(
     **kw: Any,
 ) -> int:
     """:func:`labrl.lifecycle.run_with_cleanup` with a progress display, then report the
-    message and the summary; returns the exit code."""
+    message (one line on stderr) and the summary; returns the exit code."""
     progress = EpisodeProgress(total or recipe.run.episodes, done, quiet)
     outcome = run_with_cleanup(recipe, out, body, progress=progress, **kw)
+    report(outcome, quiet)
+    return outcome.code
+
+
+def report(outcome: Outcome, quiet: bool) -> None:
+    """The outcome's message as one line on stderr (``labrl: error: ...`` unless interrupted),
+    then the summary line on stdout (unless ``quiet`` and failed)."""
     run_dir = outcome.run_dir
     if outcome.message:
-        where = f" ({run_dir.path})" if run_dir is not None else ""
-        err_console.print(
-            f"[bold red]labrl:[/] {outcome.message}{where}", highlight=False, soft_wrap=True
-        )
+        where = ""
+        if run_dir is not None and str(run_dir.path) not in outcome.message:
+            where = f" ({run_dir.path})"
+        interrupted = outcome.status == "interrupted" and outcome.code == 130
+        prefix = "labrl: " if interrupted else "labrl: error: "
+        say(err_console, f"{outcome.message}{where}", prefix)
     if outcome.summary is not None and (not quiet or outcome.code == 0):
-        summary = outcome.summary
-        console.print(
-            f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
-            f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}",
-            highlight=False,
-            soft_wrap=True,
-        )
-    return outcome.code
+        say(console, summary_line(run_dir, outcome.summary))
+
+
+def summary_line(run_dir: Any, summary: dict[str, Any]) -> str:
+    return (
+        f"{run_dir.path}  solved_at={summary.get('solved_at')}  "
+        f"best_ma100={summary.get('best_ma100')}  status={summary.get('status')}"
+    )
 
 
 # -- commands -------------------------------------------------------------------
@@ -178,36 +229,63 @@ def run(
     quiet: QuietOpt = False,
 ) -> None:
     """Train the readout online (Algorithm 1) and record the run."""
-    from labrl.loop import train
-    from labrl.runs import RunDirectory
-
-    if resume is not None:
-        if recipe is not None or seed is not None or backend is not None:
-            raise InputError(
-                "--resume takes the recipe of the run; give no RECIPE, --seed or --backend"
-            )
-        run_dir = RunDirectory.open(resume)
-        bad = [s for s in (set_ or []) if not s.split("=")[0].startswith("backend.")]
-        if bad:
-            raise InputError(
-                f"--resume: only backend.* keys may change (e.g. addresses), not {bad[0]}"
-            )
-        rec = load_recipe(run_dir.recipe_path, _overrides(set_, None, episodes, None))
-        state = run_dir.load_state()
-        done = 0 if state is None else int(state["episode"])
-        if done >= rec.run.episodes:
-            console.print(f"{run_dir.path}: already has {done} episodes; nothing to do")
-            raise typer.Exit(0)
-        run_dir.write_recipe(rec.to_yaml())
-    else:
+    if resume is None:
         rec = load_recipe(recipe, _overrides(set_, backend, episodes, seed))
-        run_dir, done = None, 0
+        raise typer.Exit(execute(rec, out, quiet, _train_body(rec, False)))
+    if recipe is not None or seed is not None or backend is not None:
+        raise InputError(
+            "--resume takes the recipe of the run; give no RECIPE, --seed or --backend"
+        )
+    raise typer.Exit(_resume(resume, set_, episodes, quiet))
+
+
+def _train_body(rec: Recipe, resume: bool) -> Callable[..., dict]:
+    from labrl.loop import train
 
     def body(be: ReservoirBackend, rd: RunDirectory, progress: EpisodeProgress) -> dict:
-        return train(rec, be, rd, on_episode=progress, resume=resume is not None)
+        return train(rec, be, rd, on_episode=progress, resume=resume)
 
-    code = execute(rec, out, quiet, body, run_dir=run_dir, done=done)
-    raise typer.Exit(code)
+    return body
+
+
+def _resume(path: Path, set_: list[str] | None, episodes: int | None, quiet: bool) -> int:
+    """``labrl run --resume PATH``: continue the run on its backend, as its owner.
+
+    Only ``backend.*`` keys (not ``backend.kind``) and ``--episodes`` may
+    change; recipe.yaml is rewritten only if one of them does. A run whose
+    state already has every episode gets its missing summary.json and
+    rewards.png (a kill after the last state save); otherwise nothing to do.
+    """
+    run_dir = RunDirectory.open(path)
+    bad = [s for s in (set_ or []) if not s.split("=")[0].startswith("backend.")]
+    if bad:
+        raise InputError(f"--resume: only backend.* keys may change (e.g. addresses), not {bad[0]}")
+    started = load_recipe(run_dir.recipe_path)
+    rec = load_recipe(run_dir.recipe_path, _overrides(set_, None, episodes, None))
+    if rec.backend.kind != started.backend.kind:
+        raise InputError(
+            f"--resume: the run continues on the backend it started on ({started.backend.kind}), "
+            f"not {rec.backend.kind}; start a new run for that"
+        )
+    with run_dir.owned():  # a second owner is refused here, before anything is read or written
+        state = run_dir.load_state()
+        done = 0 if state is None else int(state["episode"])
+        del state
+        if done >= rec.run.episodes:
+            summary = run_dir.read_summary()
+            if (
+                summary.get("status") == "completed"
+                and summary.get("episodes") == done
+                and run_dir.plot_path.is_file()
+            ):
+                say(console, f"{run_dir.path}: already has {done} episodes; nothing to do")
+                return 0
+            run_dir.truncate_episodes(done)
+            summary = finish_run(run_dir, rec, "completed")
+            say(console, summary_line(run_dir, summary))
+            return 0
+        run_dir.write_recipe(rec.to_yaml())
+        return execute(rec, path, quiet, _train_body(rec, True), run_dir=run_dir, done=done)
 
 
 @app.command("eval")
@@ -228,7 +306,6 @@ def eval_(
 ) -> None:
     """Play frozen readout weights of a run (no learning; the paper's Fig. 4c)."""
     from labrl.loop import evaluate
-    from labrl.runs import RunDirectory
 
     source = RunDirectory.open(run_dir)
     rec = load_recipe(source.recipe_path, _overrides(set_, backend, None, None))
@@ -248,8 +325,11 @@ def validate(
     recipe: Annotated[Path, typer.Argument(help="recipe YAML")],
     set_: SetOpt = None,
 ) -> None:
-    """Check a recipe and print it fully resolved."""
+    """Check a recipe, build its task (without running it) and print the recipe fully resolved."""
+    from labrl.task import check_task
+
     rec = load_recipe(recipe, list(set_ or []))
+    check_task(rec)  # the checks `labrl run` and `labrl sweep` make before anything is created
     sys.stdout.write(rec.to_yaml())
 
 
@@ -262,7 +342,6 @@ def plot(
 ) -> None:
     """Reward per episode with the 100-episode moving average, one or several runs overlaid."""
     from labrl.plots import plot_rewards
-    from labrl.runs import RunDirectory
     from labrl.task import reward_threshold
 
     dirs = [RunDirectory.open(p) for p in run_dirs]
@@ -271,7 +350,7 @@ def plot(
     if out is None:
         out = dirs[0].plot_path if len(dirs) == 1 else Path("rewards.png")
     plot_rewards(curves, out, title=title, threshold=reward_threshold(recipes[0].env.id))
-    console.print(str(out))
+    say(console, str(out))
 
 
 @app.command()
@@ -340,13 +419,88 @@ def _register_unavailable(name: str, reason: str) -> None:
 _load_plugin_commands()
 
 
-def _register_core_commands() -> None:
-    from labrl.sweep import register_sweep  # imports this module: register after it is built
+# -- sweep commands (labrl.sweep) -------------------------------------------------
+@app.command("sweep")
+@reports_errors
+def sweep(
+    recipe: RecipeArg = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid",
+            help="KEY=V1,V2,... or KEY=start:stop:step (stop included); repeat for a product",
+        ),
+    ] = None,
+    trials: Annotated[
+        int | None, typer.Option(help="seeds per grid point: run.seed = 0..N-1 (default 10)")
+    ] = None,
+    seeds: Annotated[
+        str | None, typer.Option(help="explicit seeds instead, e.g. 0,1,2 or 10:19:1")
+    ] = None,
+    episodes: Annotated[int | None, typer.Option(help="training episodes per trial")] = None,
+    out: Annotated[Path, typer.Option(help="sweep folder: trials.csv, trials/, sweep.png")] = Path(
+        "sweep"
+    ),
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786"),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            min=0, help="LocalCluster worker processes (default: cores); 0: one at a time, here"
+        ),
+    ] = None,
+    retries: Annotated[
+        int, typer.Option(min=0, help="runs again a trial whose worker died, this often")
+    ] = 2,
+    lockstep: Annotated[
+        int,
+        typer.Option(min=1, help="train up to K seeds of a grid point together in one task"),
+    ] = 1,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="override one recipe key for every trial")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run a grid of recipe values x seeds on Dask; collect DIR/trials.csv (Fig. 5)."""
+    from labrl.sweep import plan_sweep, run_sweep
 
-    register_sweep(app)
+    plan = plan_sweep(recipe, grid or [], out, trials, seeds, set_ or [], episodes)
+    code = run_sweep(plan, scheduler, workers, retries, quiet, lockstep=lockstep)
+    raise typer.Exit(code)
 
 
-_register_core_commands()
+@app.command("sweep-plot")
+@reports_errors
+def sweep_plot(
+    sweep_dir: Annotated[Path, typer.Argument(help="a folder made by labrl sweep")],
+    x: Annotated[str | None, typer.Option(help="grid key on the x axis (default: first)")] = None,
+    curve: Annotated[
+        str | None, typer.Option(help="grid key, one curve per value (default: second)")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="figure file .png/.svg/.pdf (default: DIR/sweep.png)")
+    ] = None,
+    title: Annotated[str | None, typer.Option(help="figure title")] = None,
+) -> None:
+    """Best 100-episode average against a grid key, min/max over trials (Fig. 5a/5b)."""
+    from labrl.sweep import plot_sweep_dir
+
+    path = plot_sweep_dir(sweep_dir, out, x=x, curve=curve, title=title)
+    sys.stdout.write(f"{path}\n")
+
+
+# -- end of sweep commands ------------------------------------------------------------
+
+
+def _register_serve() -> None:
+    from labrl.serve.command import register as register_serve
+
+    register_serve(app)
+
+
+_register_serve()
 
 
 def main() -> None:

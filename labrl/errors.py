@@ -1,7 +1,7 @@
 """The single error hierarchy of labrl.
 
 Every error the command line reports without a traceback derives from
-:class:`Error`. Its ``exit_code`` is what ``labrl`` exits with (DESIGN.md:
+:class:`Error`. Its ``exit_code`` is what ``labrl`` exits with (docs/design.md:
 1 runtime failure, 2 bad input).
 """
 
@@ -49,3 +49,11 @@ class InstrumentError(Error):
 
 class DivergenceError(Error):
     """The readout weights became NaN or infinite (exit 1)."""
+
+
+class StorageError(Error):
+    """A run-directory file that could not be written: a full disk, a lost mount (exit 1)."""
+
+
+class LockedError(Error):
+    """A run directory or instrument owned by another process; nothing was done (exit 1)."""
