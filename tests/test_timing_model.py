@@ -123,3 +123,37 @@ def test_another_emulator_seed_gives_other_node_noise():
             nodes.append(backend.respond(inputs(backend, 1)[0]))
     assert np.array_equal(nodes[0], nodes[1])
     assert not np.array_equal(nodes[0], nodes[2])
+
+
+@pytest.mark.parametrize("command", [["emulate"], ["bench", "--backend", "awg-osc"]])
+def test_an_unknown_timing_profile_exits_2_with_one_line(command):
+    result = CliRunner().invoke(app, [*command, "--timing", "wan"])
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "--timing 'wan': expected" in lines[0] and "paper" in lines[0]
+
+
+def test_labrl_emulate_serves_the_profile_and_the_seed_it_is_given():
+    import os
+    import selectors
+    import signal
+    import subprocess
+
+    from tests.conftest import labrl_cmd
+
+    proc = subprocess.Popen(
+        labrl_cmd("emulate", "--timing", "paper", "--seed", "5", "--fault", "no-trigger"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        text, deadline = "", time.monotonic() + 60
+        while "scope.resource=" not in text and time.monotonic() < deadline:
+            if sel.select(timeout=0.2):
+                text += os.read(proc.stdout.fileno(), 4096).decode()
+        assert "timing: paper, seed: 5" in text and "fault: no-trigger" in text
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
