@@ -3,7 +3,8 @@
 tests/data/regression/ holds, per case, episodes.csv without ``wall_s`` and the
 final checkpoint's weights, recorded by this file's ``record`` mode from the
 code at cd27353 (tests/data/regression/README.md). A single run goes through
-``labrl.loop.train``; a group of seeds through the lockstep loop.
+``labrl.loop.train``, a group of seeds through the lockstep loop, an ``eval_``
+case through ``labrl.loop.evaluate`` (frozen weights).
 
 Record (from a checkout of the reference commit)::
 
@@ -39,6 +40,8 @@ CASES: dict[str, tuple[str | None, list[str], list[int] | None]] = {
         ["run.episodes=2", "agent.batch=32", *NOISY_DDE],
         [4, 7],
     ),
+    # frozen weights (cartpole_sim's final ones), epsilon 0.2: exploration draws too
+    "eval_cartpole_sim": (None, ["run.seed=3", "agent.eval_epsilon=0.2"], None),
 }
 COLUMNS = ["episode", "return", "steps", "epsilon", "train_return", "total_steps"]
 
@@ -55,6 +58,12 @@ def run_case(name: str, parent: Path) -> dict[str, tuple[list[dict[str, str]], n
 
     path, overrides, seeds = CASES[name]
     recipe = load_recipe(path, overrides)
+    if name.startswith("eval_"):
+        rd = RunDirectory.create(parent, name)
+        weights = np.load(DATA / name.removeprefix("eval_") / "run" / "weights.npy")
+        with loop.make_backend(recipe) as backend:
+            loop.evaluate(recipe, backend, weights, rd, episodes=6)
+        return {"run": (_rows(rd), weights)}
     if seeds is None:
         rd = RunDirectory.create(parent, name)
         with loop.make_backend(recipe) as backend:
