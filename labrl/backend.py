@@ -22,13 +22,14 @@ x of Eq. (5).
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from labrl.errors import BackendUnavailable
+from labrl.errors import BackendUnavailable, InputError
 
 if TYPE_CHECKING:
     from labrl.recipe import Recipe
@@ -43,35 +44,71 @@ class NoSettings(BaseModel):
 
 
 class ReservoirBackend(abc.ABC):
-    """A reservoir that maps a masked input u (N,) to node states v (N,).
+    """Reservoirs that map masked inputs u (N,) to node states v (N,), for B >= 1 trials.
 
     Subclasses set ``name`` and ``Settings`` (a pydantic model for the
     recipe section ``backend.<name with - as _>``; validated with
     ``context={"reservoir": recipe.reservoir}`` so cross-checks against the
     node count or interval can raise) and implement ``respond``.
 
+    Trials. One instance runs B trials of one recipe in lockstep (B = 1 for
+    ``labrl run``, B seeds for ``labrl sweep --lockstep``), built from one
+    generator per trial. Trial i is row i everywhere: ``respond_batch(U)``
+    answers row i of U for trial i, drawing trial i's noise from its own
+    generator only, exactly as a backend built for trial i alone would; so a
+    trial's answers do not depend on the others. ``reset(trials)`` starts an
+    episode of some trials, ``get_state(i)``/``set_state(state, i)`` save and
+    restore trial i alone, in the form a one-trial backend uses. A backend
+    that runs several trials (``max_trials`` not 1) overrides
+    ``respond_batch``, ``reset``, ``get_state`` and ``set_state``; one that
+    does not implements ``respond`` and inherits the rest.
+
     Args:
         recipe: the fully validated recipe of the run.
         settings: this backend's validated ``Settings`` instance.
-        rng: the run's generator for this backend's noise; the backend
-            owns it and saves it in ``get_state`` so a resumed run
-            continues the same noise sequence.
+        rng: the run's generator for this backend's noise, or one generator
+            per trial (B = len); the backend owns them and saves each in
+            ``get_state`` so a resumed trial continues the same noise sequence.
+
+    Raises:
+        InputError: more trials than ``max_trials``.
     """
 
     name: ClassVar[str] = ""
     Settings: ClassVar[type[BaseModel]] = NoSettings
     #: False for instruments: the same input does not give the same nodes.
     deterministic: ClassVar[bool] = True
+    #: Trials one instance runs at once, None for any number. 1 (the default)
+    #: for a backend with one physical reservoir, as awg-osc's instruments.
+    max_trials: ClassVar[int | None] = 1
 
-    def __init__(self, recipe: Recipe, settings: BaseModel, rng: np.random.Generator):
+    def __init__(
+        self,
+        recipe: Recipe,
+        settings: BaseModel,
+        rng: np.random.Generator | Sequence[np.random.Generator],
+    ):
+        rngs = [rng] if isinstance(rng, np.random.Generator) else list(rng)
+        if not rngs:
+            raise ValueError(f"{self.name}: give at least one generator (one per trial)")
+        if self.max_trials is not None and len(rngs) > self.max_trials:
+            raise InputError(too_many_trials(self.name, self.max_trials, len(rngs)))
         self.recipe = recipe
         self.settings = settings
-        self.rng = rng
+        #: One generator per trial; ``rng`` is trial 0's (the run's, for B = 1).
+        self.rngs = rngs
+        self.rng = rngs[0]
+        self.n_trials: int = len(rngs)
         self.n_nodes: int = recipe.reservoir.nodes
 
     @classmethod
-    def from_recipe(cls, recipe: Recipe, rng: np.random.Generator) -> ReservoirBackend:
-        """Build the backend with its settings taken from ``recipe.backend``."""
+    def from_recipe(
+        cls, recipe: Recipe, rng: np.random.Generator | Sequence[np.random.Generator]
+    ) -> ReservoirBackend:
+        """Build the backend with its settings taken from ``recipe.backend``.
+
+        ``rng``: one generator (one trial) or a list of one per trial.
+        """
         return cls(recipe, recipe.backend_settings(cls.name), rng)
 
     # -- lifecycle -------------------------------------------------------
@@ -81,8 +118,8 @@ class ReservoirBackend(abc.ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources. Always safe to call, also twice; hardware outputs off."""
 
-    def reset(self) -> None:  # noqa: B027 - optional hook
-        """Start of an episode (may be a no-op)."""
+    def reset(self, trials: Sequence[int] | None = None) -> None:  # noqa: B027 - optional hook
+        """Start of an episode of ``trials`` (indices; None: every trial). May be a no-op."""
 
     def __enter__(self) -> ReservoirBackend:
         self.open()
@@ -94,7 +131,7 @@ class ReservoirBackend(abc.ABC):
     # -- the reservoir ---------------------------------------------------
     @abc.abstractmethod
     def respond(self, u: np.ndarray) -> np.ndarray:
-        """Node states for one input.
+        """Node states for one input of a one-trial backend.
 
         Args:
             u: masked input of Eq. (1), shape ``(N,)``, float.
@@ -102,98 +139,71 @@ class ReservoirBackend(abc.ABC):
             node states v_n, shape ``(N,)``, float (float32 or float64).
         """
 
-    def respond_batch(self, U: np.ndarray) -> np.ndarray:
-        """Node states for B independent inputs, ``(B, N) -> (B, N)``.
+    def respond_batch(self, U: np.ndarray, active: Sequence[int] | None = None) -> np.ndarray:
+        """Node states of every trial for its own input, ``(B, N) -> (B, N)``, a new array.
 
-        The default calls ``respond`` per row; simulated backends override
-        it with one vectorised call (B independent reservoirs in lockstep).
+        Row i of ``U`` is trial i's input. ``active`` (indices, ascending)
+        restricts the call to those trials: the other rows of ``U`` are not
+        read, their answers are unspecified, and they draw no noise. The loop
+        leaves out only trials that have finished (a batched reservoir may let
+        them run on with zero input). The default serves a one-trial backend
+        through ``respond``; backends that run several trials override it
+        with one vectorised call.
         """
-        U = np.atleast_2d(U)
-        return np.stack([np.asarray(self.respond(u), dtype=np.float64) for u in U])
+        U = np.asarray(U)
+        if U.shape != (self.n_trials, self.n_nodes):
+            raise InputError(
+                f"{self.name}: inputs must have shape (B, N) = ({self.n_trials}, {self.n_nodes}),"
+                f" got {U.shape}"
+            )
+        rows = range(self.n_trials) if active is None else active
+        out = np.zeros(U.shape)
+        for i in rows:
+            out[i] = self.respond(U[i])
+        return out
 
     # -- records and resume ----------------------------------------------
     def describe(self) -> dict[str, Any]:
-        """Identity and settings, stored in the run's meta.json."""
-        return {
+        """Identity and settings, stored in the run's meta.json (``trials`` when B > 1)."""
+        d = {
             "name": self.name,
             "class": f"{type(self).__module__}.{type(self).__qualname__}",
             "n_nodes": self.n_nodes,
             "deterministic": self.deterministic,
             "settings": self.settings.model_dump(mode="json"),
         }
+        if self.n_trials > 1:
+            d["trials"] = self.n_trials
+        return d
 
-    def get_state(self) -> dict[str, Any]:
-        """Everything needed to continue bit for bit (picklable): RNG and dynamics."""
-        return {"rng": self.rng.bit_generator.state}
+    def get_state(self, trial: int = 0) -> dict[str, Any]:
+        """Everything trial ``trial`` needs to continue bit for bit: its RNG and dynamics.
 
-    def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what ``get_state`` returned."""
-        self.rng.bit_generator.state = state["rng"]
+        Nested dicts and lists of numpy arrays, ints, floats, str, bool and None,
+        the same for trial i of a group as for a one-trial backend of its seed.
+        """
+        return {"rng": self.rngs[trial].bit_generator.state}
+
+    def set_state(self, state: dict[str, Any], trial: int = 0) -> None:
+        """Restore trial ``trial`` from what ``get_state`` returned (for it or a one-trial run)."""
+        self.rngs[trial].bit_generator.state = state["rng"]
 
     def episode_stats(self) -> dict[str, float]:
         """Per-episode figures for episodes.csv (e.g. mean step timings); reset on read.
 
-        The keys must be the same for every episode of a run.
+        Read at every episode end (of any trial). The keys must be the same for
+        every episode of a run.
         """
         return {}
 
-    @classmethod
-    def lockstep(cls, recipe: Recipe, rngs: list[np.random.Generator]) -> LockstepReservoirs:
-        """B reservoirs of one recipe, one per trial (``rngs[i]`` is trial i's backend RNG).
 
-        Row i must give exactly what ``from_recipe(recipe, rngs[i])`` gives for the
-        same inputs. The default runs B instances one after another; simulated
-        backends override it with one vectorised call per step.
-        """
-        return LockstepReservoirs([cls(recipe, recipe.backend_settings(cls.name), g) for g in rngs])
-
-
-class LockstepReservoirs:
-    """B independent reservoirs advanced together (``labrl.lockstep.train_many``).
-
-    Each global step every unfinished trial presents one input; finished
-    trials are left out of ``rows``.
-    """
-
-    def __init__(self, members: list[ReservoirBackend]):
-        self.members = members
-        self.n_nodes = members[0].n_nodes
-
-    def __len__(self) -> int:
-        return len(self.members)
-
-    def open(self) -> None:
-        for m in self.members:
-            m.open()
-
-    def close(self) -> None:
-        errors = []
-        for m in self.members:  # close every member even if one fails
-            try:
-                m.close()
-            except Exception as exc:
-                errors.append(exc)
-        if errors:
-            raise errors[0]
-
-    def reset_rows(self, rows: np.ndarray) -> None:
-        """Episode start for trials ``rows``."""
-        for i in rows:
-            self.members[i].reset()
-
-    def respond_rows(self, U: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Node states (len(rows), N) float32 for inputs U (len(rows), N) of trials ``rows``."""
-        out = np.empty((len(rows), self.n_nodes), dtype=np.float32)
-        for j, i in enumerate(rows):
-            out[j] = self.members[i].respond(U[j])
-        return out
-
-    def member_state(self, i: int) -> dict[str, Any]:
-        """Trial i's backend state in ``get_state``'s form (for ``--resume``)."""
-        return self.members[i].get_state()
-
-    def describe(self) -> dict[str, Any]:
-        return self.members[0].describe()
+def too_many_trials(kind: str, max_trials: int, asked: int) -> str:
+    """The message for a backend asked to run more trials at once than it can."""
+    runs = "one trial" if max_trials == 1 else f"{max_trials} trials"
+    return (
+        f"--lockstep needs a backend that runs several trials at once; {kind} runs {runs}"
+        f" at a time, asked for {asked}"
+    )
 
 
 _registered: dict[str, type[ReservoirBackend]] = {}

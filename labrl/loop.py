@@ -1,19 +1,21 @@
 """Algorithm 1 of the paper: online Q-learning with a reservoir as the Q-function.
 
-``train()`` runs the episodes of a recipe on an open backend and records
-them in a run directory; ``evaluate()`` plays frozen weights (the paper's
-Fig. 4c). Both share ``play_episode()``, the one function that knows how an
-episode starts and ends (gymnasium >= 1.0: ``terminated`` does not
-bootstrap, ``truncated`` at the time limit does).
+One step loop, :func:`_play`, runs B >= 1 trials of one recipe in lockstep
+(trials differ only in ``run.seed``): :func:`train` is B = 1 (``labrl run``),
+:func:`train_trials` B trials (``labrl sweep --lockstep``), :func:`evaluate`
+plays frozen weights (the paper's Fig. 4c). Each pass, every running trial
+takes one step::
 
-Per step (Algorithm 1)::
-
-    v_n  = reservoir(encode(s_n))                 Eq. (1)-(2), node states
-    a_n  = argmax_a w_a . v_n, or random w.p. eps Eq. (3)
-    s_{n+1}, r_{n+1} = env.step(a_n)
-    v_{n+1} = reservoir(encode(s_{n+1}))
+    a_n  = argmax_a w_a . v_n, or random w.p. eps   Eq. (3)
+    s_{n+1}, r_{n+1} = env.step(a_n)                (env.reset at an episode start)
+    v_{n+1} = reservoir(encode(s_{n+1}))            Eq. (1)-(2), all trials in one call
     memory <- (v_n, a_n, r_{n+1}, v_{n+1}, terminated)
-    Eq. (4) over a minibatch of 256 from memory, sample by sample
+    Eq. (4) over a minibatch of 256 from memory, sample by sample, all trials in one call
+
+gymnasium >= 1.0: ``terminated`` does not bootstrap; ``truncated`` (the time
+limit) does unless ``agent.bootstrap_truncated`` is false. Every trial draws
+only from its own generators (:class:`Seeds`), so trial i of a group plays
+exactly the episodes of ``labrl run --seed S_i``.
 """
 
 from __future__ import annotations
@@ -26,32 +28,20 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from labrl.agent import LinearQAgent, epsilon_at, initial_weights
-from labrl.backend import ReservoirBackend
+from labrl.agent import LinearQAgent, Readouts, epsilon_at, initial_weights
+from labrl.backend import ReservoirBackend, get_backend, too_many_trials
 from labrl.encoding import InputEncoder, make_mask, observation_bounds
 from labrl.errors import DivergenceError, InputError
-from labrl.recipe import AgentSection, Recipe
+from labrl.recipe import Recipe, validate_recipe
 from labrl.replay import ReplayMemory
-from labrl.runs import EPISODE_COLUMNS, RunDirectory, summarise
+from labrl.runs import EPISODE_COLUMNS, RunDirectory, moving_average, summarise
 from labrl.task import make_env, reward_threshold, standard_score
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
+TrialCallback = Callable[[int, dict[str, Any]], None]
 
 
-# -- the task's input ---------------------------------------------------------------
-def make_encoder(recipe: Recipe, env: gym.Env) -> InputEncoder:
-    """Eq. (1) for this task: bounds from the recipe or the task, mask from ``mask_seed``
-    (null: from ``run.seed``, so every seed of a sweep has its own mask)."""
-    space = env.observation_space
-    low, high = observation_bounds(
-        recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
-    )
-    res = recipe.reservoir
-    mask_seed = res.mask_seed if res.mask_seed is not None else Seeds(recipe.run.seed).mask_seed()
-    mask = make_mask(low.size, res.nodes, mask_seed)
-    return InputEncoder(mask, res.input_scale, res.input_bias, low, high)
-
-
+# -- seeds and the pieces of a trial ---------------------------------------------------
 @dataclass
 class Seeds:
     """The one seeding block: every generator of a run derives from ``run.seed``."""
@@ -80,11 +70,37 @@ class Seeds:
         return int(ss.generate_state(1)[0])
 
 
-def make_backend(recipe: Recipe) -> ReservoirBackend:
-    """The recipe's reservoir (not yet opened), seeded from ``run.seed``."""
-    from labrl.backend import get_backend
+def make_encoder(recipe: Recipe, env: gym.Env) -> InputEncoder:
+    """Eq. (1) for this task: bounds from the recipe or the task, mask from ``mask_seed``
+    (null: from ``run.seed``, so every seed of a sweep has its own mask)."""
+    space = env.observation_space
+    low, high = observation_bounds(
+        recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
+    )
+    res = recipe.reservoir
+    mask_seed = res.mask_seed if res.mask_seed is not None else Seeds(recipe.run.seed).mask_seed()
+    mask = make_mask(low.size, res.nodes, mask_seed)
+    return InputEncoder(mask, res.input_scale, res.input_bias, low, high)
 
-    return get_backend(recipe.backend.kind).from_recipe(recipe, Seeds(recipe.run.seed).backend())
+
+def make_backend(recipe: Recipe, trial_seeds: list[int] | None = None) -> ReservoirBackend:
+    """The recipe's reservoir (not yet opened), seeded from ``run.seed``, or for a group of
+    trials, one per seed of ``trial_seeds`` (trial i's noise from ``Seeds(trial_seeds[i])``).
+
+    Raises:
+        InputError: a group on a backend that runs one trial at a time.
+    """
+    cls = get_backend(recipe.backend.kind)
+    if trial_seeds is None:
+        return cls.from_recipe(recipe, Seeds(recipe.run.seed).backend())
+    return cls.from_recipe(recipe, [Seeds(s).backend() for s in trial_seeds])
+
+
+def trial_recipe(recipe: Recipe, seed: int) -> Recipe:
+    """``recipe`` with ``run.seed = seed``, validated."""
+    data = recipe.model_dump(mode="json")
+    data["run"]["seed"] = seed
+    return validate_recipe(data, recipe.source)
 
 
 def make_learner(
@@ -97,7 +113,6 @@ def make_learner(
     return agent, ReplayMemory(ag.memory, n_nodes)
 
 
-# -- one episode ---------------------------------------------------------------
 def stored_terminated(terminated: bool, truncated: bool, bootstrap_truncated: bool) -> bool:
     """The replay memory's ``terminated`` flag of a step (no max term in Eq. (4) if True).
 
@@ -106,60 +121,58 @@ def stored_terminated(terminated: bool, truncated: bool, bootstrap_truncated: bo
     return terminated or (truncated and not bootstrap_truncated)
 
 
-def play_episode(
-    env: gym.Env,
-    encoder: InputEncoder,
-    backend: ReservoirBackend,
-    agent: LinearQAgent,
-    epsilon: float,
-    reset_seed: int,
-    memory: ReplayMemory | None = None,
-    rules: AgentSection | None = None,
-) -> tuple[int, float]:
-    """Play one episode; learn from ``memory`` when it is given, by ``rules`` (the
-    recipe's ``agent`` section, then required: minibatch, learning start, time-limit
-    bootstrap). Returns (steps, reward sum).
+@dataclass(eq=False)
+class Trial:
+    """One trial of the loop: its task, readout and records, and the episode in progress."""
 
-    Raises:
-        DivergenceError: the weights became non-finite.
-    """
-    obs, _ = env.reset(seed=reset_seed)
-    backend.reset()
-    encode, respond, act, step = encoder.encode, backend.respond, agent.act, env.step
-    # Node states are float32 from here on (the replay memory's and the readout's
-    # type) whatever the backend returns, so a trial acts alike alone and in lockstep.
-    f32 = np.float32
-    if memory is not None:
-        if rules is None:
-            raise ValueError("play_episode: a replay memory needs the agent rules")
-        batch, learn_start, bootstrap = (
-            rules.batch,
-            rules.learning_starts,
-            rules.bootstrap_truncated,
-        )
-    v = np.asarray(respond(encode(obs)), dtype=f32)
-    steps, reward_sum = 0, 0.0
-    while True:
-        action = act(v, epsilon)
-        obs, reward, terminated, truncated, _ = step(action)
-        v_next = np.asarray(respond(encode(obs)), dtype=f32)
-        steps += 1
-        reward_sum += reward
-        if memory is not None:
-            memory.add(
-                v, action, reward, v_next, stored_terminated(terminated, truncated, bootstrap)
-            )
-            if memory.size >= learn_start and not agent.learn(memory, batch):
-                raise DivergenceError(
-                    f"the readout weights became NaN/inf at step {steps}; "
-                    "lower agent.alpha or check the node scale"
-                )
-        if terminated or truncated:
-            return steps, reward_sum
-        v = v_next
+    index: int  # row in the backend's batch
+    recipe: Recipe
+    seeds: Seeds
+    env: gym.Env
+    encoder: InputEncoder
+    agent: LinearQAgent
+    memory: ReplayMemory | None  # None: frozen weights
+    run_dir: RunDirectory
+    episodes: int  # the trial ends after this many episodes
+    episode: int = 0  # episodes done
+    total_steps: int = 0
+    status: str = "running"  # then "completed" or "diverged"
+    message: str = ""
+    saved_s: float | None = None  # time.monotonic() of the last state save in this process
+    # the episode in progress
+    starting: bool = True  # the next step is an episode start
+    epsilon: float = 1.0
+    steps: int = 0
+    reward_sum: float = 0.0
+    started_s: float = 0.0
+    action: int = 0
+    reward: float = 0.0
+    terminated: bool = False  # as stored: no bootstrap in Eq. (4)
+    ended: bool = False
+
+    def state(self, backend: ReservoirBackend) -> dict[str, Any]:
+        """Everything ``--resume`` needs to continue this trial bit for bit."""
+        return {
+            "episode": self.episode,
+            "total_steps": self.total_steps,
+            "weights": self.agent.weights,
+            "agent_rng": self.agent.rng.bit_generator.state,
+            "memory": self.memory.state(),
+            "backend": backend.get_state(self.index),
+            "mask": self.encoder.mask,
+        }
+
+    def restore(self, state: dict[str, Any], backend: ReservoirBackend) -> None:
+        """Continue from a saved :meth:`state` (also one saved by a run of this seed alone)."""
+        if not np.array_equal(state["mask"], self.encoder.mask):
+            raise InputError(f"{self.run_dir.path}: the recipe's input mask differs from the run's")
+        self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
+        self.agent.weights[:] = state["weights"]
+        self.agent.rng.bit_generator.state = state["agent_rng"]
+        self.memory.load_state(state["memory"])
+        backend.set_state(state["backend"], self.index)
 
 
-# -- records ----------------------------------------------------------------------
 def episode_row(
     episode: int,
     score: float,
@@ -176,30 +189,136 @@ def episode_row(
     return {**dict(zip(EPISODE_COLUMNS, values, strict=True)), **extra}
 
 
-def save_resume_state(
-    run_dir: RunDirectory,
-    episodes_done: int,
-    total_steps: int,
-    agent: LinearQAgent,
-    memory: ReplayMemory,
-    backend_state: dict[str, Any],
-    encoder: InputEncoder,
+# -- the step loop -------------------------------------------------------------------
+def _play(
+    trials: list[Trial],
+    backend: ReservoirBackend,
+    readouts: Readouts | None,
+    on_episode: Callable[[Trial, dict[str, Any]], None] | None,
+    epsilon: float | None = None,
 ) -> None:
-    """Everything ``--resume`` needs, written atomically (state/latest.pkl)."""
-    run_dir.save_state(
-        {
-            "episode": episodes_done,
-            "total_steps": total_steps,
-            "weights": agent.weights,
-            "agent_rng": agent.rng.bit_generator.state,
-            "memory": memory.state(),
-            "backend": backend_state,
-            "mask": encoder.mask,
-        }
-    )
+    """Step every trial until it has played its episodes (or its weights diverged).
+
+    ``readouts`` None plays frozen weights: nothing stored, no Eq. (4), no
+    checkpoints or state. ``epsilon`` None follows the recipe's schedule.
+    """
+    recipe = trials[0].recipe
+    ag, run = recipe.agent, recipe.run
+    score = standard_score(recipe.env.id)
+    n_trials, n_nodes = backend.n_trials, backend.n_nodes
+    U = np.zeros((n_trials, n_nodes))  # each trial's masked input, Eq. (1)
+    V = np.zeros((n_trials, n_nodes), dtype=np.float32)  # each trial's node states v_n
+    running = [t for t in trials if t.status == "running"]
+    # the trials the backend steps (None: all); finished trials are left out
+    active = None if len(running) == n_trials else [t.index for t in running]
+
+    while running:
+        # -- one step per trial: an episode start, or act (Eq. (3)) and env.step
+        starting = [t.index for t in running if t.starting]
+        if starting:
+            backend.reset(starting)
+        for t in running:
+            if t.starting:
+                obs, _ = t.env.reset(seed=t.seeds.env_reset_seed(t.episode))
+                t.epsilon = (
+                    epsilon_at(t.episode, ag.epsilon_min, ag.epsilon_decay)
+                    if epsilon is None
+                    else epsilon
+                )
+                t.steps, t.reward_sum, t.started_s = 0, 0.0, time.perf_counter()
+            else:
+                t.action = t.agent.act(V[t.index], t.epsilon)
+                obs, t.reward, terminated, truncated, _ = t.env.step(t.action)
+                t.terminated = stored_terminated(terminated, truncated, ag.bootstrap_truncated)
+                t.ended = terminated or truncated
+                t.steps += 1
+                t.reward_sum += t.reward
+            U[t.index] = t.encoder.encode(obs)
+        # -- the reservoir's answer for every trial, Eq. (1)-(2); float32 from here on
+        # (the replay memory's and the readout's type) whatever the backend returns
+        V_next = np.asarray(backend.respond_batch(U, active), dtype=np.float32)
+        # -- store the transition; Eq. (4) for the trials with enough stored
+        learners, stopped = [], False
+        for t in running:
+            if t.starting:
+                t.starting = False
+            elif t.memory is not None:
+                i = t.index
+                t.memory.add(V[i], t.action, t.reward, V_next[i], t.terminated)
+                if t.memory.size >= ag.learning_starts:
+                    learners.append(i)
+        if learners:
+            for i in readouts.learn(learners):
+                t, stopped = trials[i], True
+                t.status = "diverged"
+                t.message = (
+                    f"the readout weights became NaN/inf at step {t.steps}; "
+                    "lower agent.alpha or check the node scale"
+                )
+        V = V_next
+        # -- episode end: record, then checkpoint, then state (rows past the saved
+        # state are dropped on resume and re-played, bit for bit on a simulated backend)
+        for t in running:
+            if not t.ended or t.status != "running":
+                continue
+            t.ended = False
+            t.total_steps += t.steps
+            row = episode_row(
+                t.episode, score(t.steps, t.reward_sum), t.steps, t.epsilon, t.reward_sum,
+                time.perf_counter() - t.started_s, t.total_steps, backend.episode_stats(),
+            )  # fmt: skip
+            t.run_dir.append_episode(row)
+            t.episode += 1
+            last = t.episode == t.episodes
+            if readouts is not None:
+                if t.episode % run.checkpoint_every == 0 or last:
+                    t.run_dir.save_checkpoint(t.episode, t.agent.weights)
+                now = time.monotonic()
+                if t.saved_s is None or now - t.saved_s >= run.state_interval_s or last:
+                    t.run_dir.save_state(t.state(backend))
+                    t.saved_s = now
+            if last:
+                t.status, stopped = "completed", True
+            else:
+                t.starting = True
+            if on_episode is not None:
+                on_episode(t, row)
+        if stopped:
+            running = [t for t in running if t.status == "running"]
+            active = [t.index for t in running]
 
 
-# -- training ---------------------------------------------------------------------
+# -- training and evaluation -----------------------------------------------------------
+def train_trials(
+    recipes: list[Recipe],
+    backend: ReservoirBackend,
+    run_dirs: list[RunDirectory],
+    on_episode: TrialCallback | None = None,
+    resume: bool = False,
+) -> list[dict[str, Any]]:
+    """Algorithm 1 for B trials of one recipe in lockstep; trial i records into ``run_dirs[i]``.
+
+    The recipes differ only in ``run.seed``; ``backend`` is open, built for
+    B trials (``make_backend(recipe, seeds)``), and closed by the caller.
+    Each trial appends its episodes to episodes.csv, checkpoints its weights
+    and saves its resumable state (after its first episode, then every
+    ``run.state_interval_s`` and at its last episode) in its own directory,
+    as ``labrl run`` does; recipe.yaml, meta.json and summary.json are the
+    caller's. With ``resume`` every trial continues from its own state (a
+    finished one only reports). A trial whose weights diverge stops alone.
+
+    Returns:
+        one summary per trial (status ``completed`` or ``diverged``), in order.
+
+    Raises:
+        InputError: recipes that differ in more than ``run.seed``, or a group
+            on a backend that runs one trial at a time.
+    """
+    trials = _train(recipes, backend, run_dirs, on_episode, resume)
+    extra = {"lockstep_trials": len(trials)} if len(trials) > 1 else {}
+    return [summary_of(t.recipe, t.run_dir, t.status, **extra) for t in trials]
+
+
 def train(
     recipe: Recipe,
     backend: ReservoirBackend,
@@ -207,7 +326,7 @@ def train(
     on_episode: EpisodeCallback | None = None,
     resume: bool = False,
 ) -> dict[str, Any]:
-    """Algorithm 1: train the readout for ``recipe.run.episodes`` episodes.
+    """Algorithm 1: train the readout for ``recipe.run.episodes`` episodes (one trial).
 
     Each finished episode is appended to episodes.csv, its weights are
     checkpointed, and the full state is saved for ``--resume``. The backend
@@ -215,61 +334,78 @@ def train(
 
     Returns:
         the summary (solved_at, best_ma100, ...) of the episodes so far.
+
+    Raises:
+        DivergenceError: the weights became non-finite.
     """
-    env = make_env(recipe)
-    try:
-        encoder = make_encoder(recipe, env)
-        seeds = Seeds(recipe.run.seed)
-        ag, run = recipe.agent, recipe.run
-        agent, memory = make_learner(recipe, seeds, int(env.action_space.n), backend.n_nodes)
-        score = standard_score(recipe.env.id)
-        first, total_steps = 0, 0
-
-        if resume and (state := run_dir.load_state()) is not None:
-            first, total_steps = state["episode"], state["total_steps"]
-            agent.weights[:] = state["weights"]
-            agent.rng.bit_generator.state = state["agent_rng"]
-            memory.load_state(state["memory"])
-            backend.set_state(state["backend"])
-            if not np.array_equal(state["mask"], encoder.mask):
-                raise InputError(f"{run_dir.path}: the recipe's input mask differs from the run's")
-        run_dir.truncate_episodes(first)
-        last_save = time.monotonic()
-
-        for episode in range(first, run.episodes):
-            epsilon = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
-            t0 = time.perf_counter()
-            steps, reward_sum = play_episode(
-                env,
-                encoder,
-                backend,
-                agent,
-                epsilon,
-                seeds.env_reset_seed(episode),
-                memory,
-                ag,
-            )
-            total_steps += steps
-            row = episode_row(
-                episode, score(steps, reward_sum), steps, epsilon, reward_sum,
-                time.perf_counter() - t0, total_steps, backend.episode_stats(),
-            )  # fmt: skip
-            # Record, then checkpoint, then state: rows past the saved state are
-            # dropped on resume and re-played, bit for bit on a simulated backend.
-            run_dir.append_episode(row)
-            if (episode + 1) % run.checkpoint_every == 0 or episode + 1 == run.episodes:
-                run_dir.save_checkpoint(episode + 1, agent.weights)
-            now = time.monotonic()
-            if now - last_save >= run.state_interval_s or episode + 1 == run.episodes:
-                save_resume_state(
-                    run_dir, episode + 1, total_steps, agent, memory, backend.get_state(), encoder
-                )
-                last_save = now
-            if on_episode is not None:
-                on_episode(row)
-    finally:
-        env.close()
+    each = None if on_episode is None else (lambda i, row: on_episode(row))
+    (trial,) = _train([recipe], backend, [run_dir], each, resume)
+    if trial.status == "diverged":
+        raise DivergenceError(trial.message)
     return summary_of(recipe, run_dir, status="completed")
+
+
+def _train(
+    recipes: list[Recipe],
+    backend: ReservoirBackend,
+    run_dirs: list[RunDirectory],
+    on_episode: TrialCallback | None,
+    resume: bool,
+) -> list[Trial]:
+    """Set up the trials of ``recipes`` (restored with ``resume``), play them, return them."""
+    _check_group(recipes, backend, run_dirs)
+    ag = recipes[0].agent
+    seeds = [Seeds(r.run.seed) for r in recipes]
+    envs = [make_env(r) for r in recipes]
+    try:
+        n_actions = int(envs[0].action_space.n)
+        weights = np.stack(
+            [
+                initial_weights(s.weights(), n_actions, backend.n_nodes, ag.weight_init)
+                for s in seeds
+            ]
+        )
+        readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma, ag.update,
+                            ag.memory, ag.batch)  # fmt: skip
+        trials = []
+        for i, (r, env, rd) in enumerate(zip(recipes, envs, run_dirs, strict=True)):
+            t = Trial(i, r, seeds[i], env, make_encoder(r, env), readouts.agents[i],
+                      readouts.memories[i], rd, r.run.episodes)  # fmt: skip
+            if resume and (state := rd.load_state()) is not None:
+                t.restore(state, backend)
+            rd.truncate_episodes(t.episode)
+            if t.episode >= t.episodes:
+                t.status = "completed"
+            trials.append(t)
+        report = None if on_episode is None else (lambda t, row: on_episode(t.index, row))
+        _play(trials, backend, readouts, report)
+    finally:
+        for env in envs:
+            env.close()
+    return trials
+
+
+def _check_group(
+    recipes: list[Recipe], backend: ReservoirBackend, run_dirs: list[RunDirectory]
+) -> None:
+    """One run directory per recipe, a backend for as many trials, recipes alike but the seed."""
+    n = len(recipes)
+    if n == 0 or len(run_dirs) != n:
+        raise InputError(
+            f"train_trials: {n} recipes need as many run directories, got {len(run_dirs)}"
+        )
+    if backend.n_trials != n:
+        if backend.max_trials is not None and n > backend.max_trials:
+            raise InputError(too_many_trials(recipes[0].backend.kind, backend.max_trials, n))
+        raise InputError(
+            f"train_trials: the backend was built for {backend.n_trials} trials, got {n} recipes"
+        )
+    first = recipes[0].model_dump(mode="json") if n > 1 else {}
+    for r in recipes[1:]:
+        other = r.model_dump(mode="json")
+        other["run"]["seed"] = first["run"]["seed"]
+        if other != first:
+            raise InputError("train_trials: the trials' recipes must differ only in run.seed")
 
 
 def evaluate(
@@ -284,9 +420,7 @@ def evaluate(
     """Play ``episodes`` episodes with frozen ``weights`` (no updates; Fig. 4c)."""
     env = make_env(recipe)
     try:
-        encoder = make_encoder(recipe, env)
         seeds = Seeds(recipe.run.seed)
-        eps = recipe.agent.eval_epsilon if epsilon is None else epsilon
         expected = (int(env.action_space.n), backend.n_nodes)
         if weights.shape != expected:
             raise InputError(
@@ -294,26 +428,17 @@ def evaluate(
                 f"{expected}"
             )
         agent = LinearQAgent(weights.copy(), recipe.agent.alpha, recipe.agent.gamma, seeds.agent())
-        score = standard_score(recipe.env.id)
-        total_steps = 0
-        for episode in range(episodes):
-            t0 = time.perf_counter()
-            steps, reward_sum = play_episode(
-                env, encoder, backend, agent, eps, seeds.env_reset_seed(episode)
-            )
-            total_steps += steps
-            row = episode_row(
-                episode, score(steps, reward_sum), steps, eps, reward_sum,
-                time.perf_counter() - t0, total_steps, backend.episode_stats(),
-            )  # fmt: skip
-            run_dir.append_episode(row)
-            if on_episode is not None:
-                on_episode(row)
+        trial = Trial(0, recipe, seeds, env, make_encoder(recipe, env), agent, None, run_dir,
+                      episodes)  # fmt: skip
+        eps = recipe.agent.eval_epsilon if epsilon is None else epsilon
+        report = None if on_episode is None else (lambda t, row: on_episode(row))
+        _play([trial], backend, None, report, epsilon=eps)
     finally:
         env.close()
     return summary_of(recipe, run_dir, status="completed")
 
 
+# -- records ----------------------------------------------------------------------
 def summary_of(recipe: Recipe, run_dir: RunDirectory, status: str, **extra: Any) -> dict[str, Any]:
     """summary.json content from the episodes recorded so far."""
     returns = run_dir.returns()
@@ -331,7 +456,7 @@ def summary_of(recipe: Recipe, run_dir: RunDirectory, status: str, **extra: Any)
 def ma100_last(returns: list[float]) -> float:
     """Mean of the last (up to) 100 returns, for progress displays."""
     tail = returns[-100:]
-    return float(np.mean(tail)) if tail else float("nan")
+    return float(moving_average(tail, len(tail))[0]) if tail else float("nan")
 
 
 __all__ = [
@@ -340,7 +465,8 @@ __all__ = [
     "make_backend",
     "make_encoder",
     "make_learner",
-    "play_episode",
     "summary_of",
     "train",
+    "train_trials",
+    "trial_recipe",
 ]

@@ -269,7 +269,7 @@ def sequential_update_many(
     alpha: float,
     gamma: float,
 ) -> None:
-    """Eq. (4) for several trials in one call (lockstep trials, ``labrl.lockstep``).
+    """Eq. (4) for several trials in one call (lockstep trials, ``labrl.agent.Readouts``).
 
     ``weights`` (T, A, N), memories (T, M, N) / (T, M), ``index`` (T, batch);
     only the trials listed in ``learners`` update. Each trial runs the same

@@ -37,10 +37,13 @@ Node states are x of Eq. (5), not normalised (DESIGN.md): the node's mean
 over its interval (``node_sampling: mean``, the default, as a scope
 averaging its 20 samples per node would give) or x at its end (``end``).
 
-Batches. ``respond_batch(U)`` advances B reservoirs, independent of each other
-and of the one ``respond`` drives, in one compiled call. They start at rest
-on the first call; a call with a different B starts B new reservoirs from
-rest (the previous batch's histories are dropped).
+Trials. A backend built with B generators runs B independent reservoirs,
+one per trial, all starting at rest; ``respond_batch(U)`` advances them by one
+input each in one compiled call. Trial i's noise comes from its own
+generator, drawn as a one-trial backend draws it, and the kernel computes
+B = 1 and B > 1 alike, so trial i's column is what a backend built for it
+alone gives. The reservoirs share one time line (one ring index): a trial
+left out of a call (finished) runs on with zero input and no noise.
 
 Example:
     >>> from labrl.recipe import validate_recipe
@@ -55,6 +58,7 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
 import numpy as np
@@ -161,18 +165,17 @@ def _cholesky3(q: np.ndarray) -> np.ndarray:
 
 
 class _Reservoirs:
-    """B reservoirs' dynamic state: x's ring buffer, its index, and y."""
+    """B reservoirs' dynamic state: x's ring buffer (shared index) and y."""
 
     __slots__ = ("hist", "pos", "y")
 
     def __init__(self, hist: np.ndarray, pos: int, y: np.ndarray):
         self.hist, self.pos, self.y = hist, pos, y
 
-    def history(self) -> np.ndarray:
-        """x over the last ``H - 1`` samples, oldest first, x now last: shape (H - 1, B)."""
+    def order(self) -> np.ndarray:
+        """Ring slots of x over the last ``H - 1`` samples, oldest first, x now last."""
         size = self.hist.shape[0]
-        order = (self.pos + 2 + np.arange(size - 1)) % size
-        return self.hist[order].copy()
+        return (self.pos + 2 + np.arange(size - 1)) % size
 
 
 class DdeBackend(ReservoirBackend):
@@ -181,18 +184,19 @@ class DdeBackend(ReservoirBackend):
     Shapes and units:
         ``respond(u)``: u of Eq. (1), ``(N,)`` float, model units (MZM phase
         ``(pi/4) u``) -> node states, ``(N,)`` float64, x of Eq. (5)
-        (dimensionless; 0 at rest, roughly in [-1, 1]).
-        ``respond_batch(U)``: ``(B, N) -> (B, N)``, B independent reservoirs.
+        (dimensionless; 0 at rest, roughly in [-1, 1]); one trial.
+        ``respond_batch(U)``: ``(B, N) -> (B, N)``, row i for trial i.
 
     Args:
         recipe: the run's validated recipe (reservoir.nodes, node_interval_ns).
         settings: :class:`DdeSettings`.
-        rng: the run's generator for xi(t); saved in ``get_state``.
+        rng: the run's generator for xi(t), or one per trial; saved in ``get_state``.
     """
 
     name: ClassVar[str] = "dde"
     Settings: ClassVar[type[BaseModel]] = DdeSettings
     deterministic: ClassVar[bool] = True  # the noise is seeded: same seed, same run
+    max_trials: ClassVar[int | None] = None
 
     def __init__(self, recipe: Any, settings: BaseModel, rng: np.random.Generator):
         super().__init__(recipe, settings, rng)
@@ -220,8 +224,8 @@ class DdeBackend(ReservoirBackend):
         self._coef, self._noise_x_std = self._coefficients()
         self._noisy = s.noise_strength > 0
         self._no_noise = np.empty((0, 3, 1))
-        self._single = self._rest(1)
-        self._batch: _Reservoirs | None = None
+        self._res = self._rest(self.n_trials)
+        self._noise = np.zeros((self.steps_per_input, 3, self.n_trials)) if self._noisy else None
 
     # -- the exact step ----------------------------------------------------
     def _coefficients(self) -> tuple[np.ndarray, float]:
@@ -293,55 +297,72 @@ class DdeBackend(ReservoirBackend):
         size = self.di + 3
         return _Reservoirs(np.zeros((size, n_res)), size - 1, np.full(n_res, self.y_rest))
 
-    def _advance(self, res: _Reservoirs, u: np.ndarray) -> np.ndarray:
-        """Run ``res`` through inputs u of shape (N, B); node states (N, B)."""
-        n_res = u.shape[1]
-        if self._noisy:
-            noise = self.rng.standard_normal((self.steps_per_input, 3, n_res))
+    def _noise_for(self, active: np.ndarray | None) -> np.ndarray:
+        """Standard normals (steps, 3, B) for one input: trial i's column from its generator."""
+        if not self._noisy:
+            return self._no_noise
+        steps = self.steps_per_input
+        if self.n_trials == 1:
+            return self.rng.standard_normal((steps, 3, 1))
+        noise = self._noise
+        if active is None:
+            trials = range(self.n_trials)
         else:
-            noise = self._no_noise
-        out = np.empty((self.n_nodes, n_res))
-        res.pos = advance(
-            res.hist, res.pos, res.y, u, self.spn, self.di, self._coef, noise, self.mean, out
-        )
-        return out
+            noise[:] = 0.0
+            trials = active
+        for i in trials:
+            noise[:, :, i] = self.rngs[i].standard_normal((steps, 3))
+        return noise
 
-    def _check(self, u: np.ndarray, ndim: int) -> np.ndarray:
+    def _check(self, u: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         u = np.asarray(u, dtype=np.float64)
-        if u.ndim != ndim or u.shape[-1] != self.n_nodes:
-            want = "(N,)" if ndim == 1 else "(B, N)"
-            raise InputError(
-                f"dde: input must have shape {want} with N = {self.n_nodes}, got {u.shape}"
-            )
+        if u.shape != shape:
+            want = "(N,)" if len(shape) == 1 else "(B, N)"
+            raise InputError(f"dde: input must have shape {want} = {shape}, got {u.shape}")
         return u
 
     # -- ReservoirBackend ----------------------------------------------------
-    def reset(self) -> None:
-        """Episode start: restart from rest if ``reset_mode`` is ``rest``, else keep running."""
-        if self.settings.reset_mode == "rest":
-            self._single = self._rest(1)
-            if self._batch is not None:
-                self._batch = self._rest(self._batch.y.shape[0])
+    def reset(self, trials: Sequence[int] | None = None) -> None:
+        """Episode start of ``trials`` (None: all): back to rest if ``reset_mode`` is ``rest``,
+        else keep running."""
+        if self.settings.reset_mode != "rest":
+            return
+        if trials is None:
+            self._res = self._rest(self.n_trials)
+        else:
+            # the other reservoirs' histories stay at the shared ring index
+            self._res.hist[:, trials] = 0.0
+            self._res.y[trials] = self.y_rest
 
     def respond(self, u: np.ndarray) -> np.ndarray:
-        """Run one input period T_m with node i's u_i held for theta (Eq. 2); x per node (Eq. 5)."""
-        u = self._check(u, 1)
-        return self._advance(self._single, u[:, None])[:, 0]
+        """Run one input period T_m with node i's u_i held for theta (Eq. 2); x per node (Eq. 5).
 
-    def respond_batch(self, U: np.ndarray) -> np.ndarray:
-        """Advance B independent reservoirs by one input each, in lockstep: (B, N) -> (B, N)."""
-        U = self._check(U, 2)
-        n_res = U.shape[0]
-        if self._batch is None or self._batch.y.shape[0] != n_res:
-            self._batch = self._rest(n_res)
-        return self._advance(self._batch, np.ascontiguousarray(U.T)).T.copy()
+        One-trial backends only.
+        """
+        if self.n_trials != 1:
+            raise InputError(f"dde: respond() serves one trial; this backend runs {self.n_trials}")
+        return self.respond_batch(self._check(u, (self.n_nodes,))[None])[0]
 
-    @classmethod
-    def lockstep(cls, recipe: Any, rngs: list[np.random.Generator]) -> Any:
-        """T reservoirs of one recipe in one compiled call (:mod:`sim_backend.dde_lockstep`)."""
-        from sim_backend.dde_lockstep import DdeLockstep
+    def respond_batch(self, U: np.ndarray, active: Sequence[int] | None = None) -> np.ndarray:
+        """Advance every trial's reservoir by its input, in one compiled call: (B, N) -> (B, N).
 
-        return DdeLockstep(recipe, rngs)
+        ``active``: only those trials read their input and draw noise; the
+        others run on with u = 0 (see :meth:`ReservoirBackend.respond_batch`).
+        """
+        U = self._check(U, (self.n_trials, self.n_nodes))
+        if active is None:
+            u = np.ascontiguousarray(U.T)
+        else:
+            active = np.asarray(active, dtype=np.int64)
+            u = np.zeros((self.n_nodes, self.n_trials))
+            u[:, active] = U[active].T
+        res = self._res
+        out = np.empty((self.n_nodes, self.n_trials))
+        res.pos = advance(
+            res.hist, res.pos, res.y, u, self.spn, self.di, self._coef,
+            self._noise_for(active), self.mean, out,
+        )  # fmt: skip
+        return np.ascontiguousarray(out.T)
 
     def describe(self) -> dict[str, Any]:
         """Identity, settings and the physics derived from them."""
@@ -369,33 +390,24 @@ class DdeBackend(ReservoirBackend):
         }
         return d
 
-    def get_state(self) -> dict[str, Any]:
-        """RNG, x's history over the delay, and y, for the single and the batch reservoirs."""
-        state = super().get_state()
-        for key, res in (("single", self._single), ("batch", self._batch)):
-            state[key] = None if res is None else {"x_history": res.history(), "y": res.y.copy()}
-        return state
+    def get_state(self, trial: int = 0) -> dict[str, Any]:
+        """Trial ``trial``'s RNG, its x over the last delay (oldest first) and its y."""
+        res = self._res
+        return {
+            **super().get_state(trial),
+            "x_history": res.hist[res.order(), trial].copy(),
+            "y": float(res.y[trial]),
+        }
 
-    def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`get_state` returned (same settings)."""
-        super().set_state(state)
-        for key in ("single", "batch"):
-            item = state.get(key)
-            if item is None:
-                if key == "batch":
-                    self._batch = None
-                continue
-            x = np.asarray(item["x_history"], dtype=np.float64)
-            y = np.asarray(item["y"], dtype=np.float64)
-            if x.ndim != 2 or x.shape[0] != self.di + 2 or x.shape[1] != y.shape[0]:
-                raise InputError(
-                    f"dde: saved history has shape {x.shape}, expected ({self.di + 2}, B);"
-                    " was it saved with other settings?"
-                )
-            hist = np.zeros((self.di + 3, x.shape[1]))
-            hist[: self.di + 2] = x
-            res = _Reservoirs(hist, self.di + 1, y.copy())
-            if key == "single":
-                self._single = res
-            else:
-                self._batch = res
+    def set_state(self, state: dict[str, Any], trial: int = 0) -> None:
+        """Restore trial ``trial`` from what :meth:`get_state` returned (same settings)."""
+        x = np.asarray(state["x_history"], dtype=np.float64)
+        res = self._res
+        if x.shape != (res.hist.shape[0] - 1,):
+            raise InputError(
+                f"dde: saved history has shape {x.shape}, expected ({res.hist.shape[0] - 1},);"
+                " was it saved with other settings?"
+            )
+        super().set_state(state, trial)
+        res.hist[res.order(), trial] = x
+        res.y[trial] = float(state["y"])

@@ -13,6 +13,7 @@ Shapes and units:
 ==========  =======  =========================================
  input u     (N,)     model units, MZM phase (pi/4) u + phi0
  output v    (N,)     float32, fraction of peak transmission
+ inputs U    (B, N)   one row per trial (``respond_batch``)
 ==========  =======  =========================================
 
 >>> import numpy as np
@@ -27,6 +28,7 @@ Shapes and units:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -34,6 +36,7 @@ from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labrl.backend import ReservoirBackend
+from labrl.errors import InputError
 from sim_backend.optics import QUADRATURE_RAD
 
 
@@ -99,12 +102,22 @@ def _elm_kernel(
 
 
 class SimBackend(ReservoirBackend):
-    """No-feedback MZM extreme learning machine with measurement noise (the experiment)."""
+    """No-feedback MZM extreme learning machine with measurement noise (the experiment).
+
+    Runs any number of trials: each has its own noise generator and noise
+    block, and one compiled call answers every trial's input. The kernel
+    treats rows independently, so trial i's row is what a one-trial backend
+    with trial i's generator returns.
+    """
 
     name = "sim"
     Settings = SimSettings
+    max_trials = None
+    #: Noise is drawn this many inputs at a time per trial (one generator call
+    #: instead of one per step); the unused rows are part of the resumable state.
+    NOISE_BLOCK = 64
 
-    def __init__(self, recipe, settings: SimSettings, rng: np.random.Generator):
+    def __init__(self, recipe, settings: SimSettings, rng):
         super().__init__(recipe, settings, rng)
         theta_s = recipe.reservoir.node_interval_ns * 1e-9
         if settings.detector_bandwidth_hz is None:
@@ -114,27 +127,29 @@ class SimBackend(ReservoirBackend):
             self._pole = math.exp(-theta_s / tau)
             self._leak = (tau / theta_s) * (1.0 - self._pole)
         self._levels = (1 << settings.adc_bits) - 1 if settings.adc_bits else 0
-        self._out = np.empty((1, self.n_nodes), dtype=np.float32)
-        # Noise is drawn NOISE_BLOCK inputs at a time (one generator call instead
-        # of one per step); the unused rows are part of the resumable state.
-        self._noise_block = np.zeros((self.NOISE_BLOCK, self.n_nodes), dtype=np.float32)
-        self._noise_row = self.NOISE_BLOCK if settings.noise_std > 0 else 0
+        shape = (self.n_trials, self.NOISE_BLOCK, self.n_nodes)
+        self._noise_block = np.zeros(shape, dtype=np.float32)
+        self._noisy = settings.noise_std > 0
+        # Next unused row of each trial's block; a full block is drawn when it is used up.
+        self._noise_row = [self.NOISE_BLOCK if self._noisy else 0] * self.n_trials
+        self._noise = np.zeros((self.n_trials, self.n_nodes), dtype=np.float32)
 
-    NOISE_BLOCK = 64
+    def _next_noise(self, trial: int) -> np.ndarray:
+        """Noise for trial ``trial``'s next input, (N,): the next row of its block."""
+        row = self._noise_row[trial]
+        block = self._noise_block[trial]
+        if row == self.NOISE_BLOCK:
+            self.rngs[trial].standard_normal(dtype=np.float32, out=block)
+            block *= np.float32(self.settings.noise_std)
+            row = 0
+        if self._noisy:
+            self._noise_row[trial] = row + 1
+        return block[row]
 
-    def _next_noise(self) -> np.ndarray:
-        """Noise for one input, (1, N): the next row of the current block."""
-        if self._noise_row == self.NOISE_BLOCK:
-            self.rng.standard_normal(dtype=np.float32, out=self._noise_block)
-            self._noise_block *= np.float32(self.settings.noise_std)
-            self._noise_row = 0
-        row = self._noise_row
-        if self.settings.noise_std > 0:
-            self._noise_row += 1
-        return self._noise_block[row : row + 1]
-
-    def _run(self, U: np.ndarray, out: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    def _run(self, U: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """Node values (B, N) float32 for inputs U (B, N) float64 and their noise (B, N)."""
         s = self.settings
+        out = np.empty(U.shape, dtype=np.float32)
         _elm_kernel(
             U,
             noise,
@@ -150,36 +165,45 @@ class SimBackend(ReservoirBackend):
         return out
 
     def respond(self, u: np.ndarray) -> np.ndarray:
-        """Node values (N,) float32 for one masked input u (N,)."""
-        U = np.ascontiguousarray(u, dtype=np.float64).reshape(1, -1)
-        return self._run(U, self._out, self._next_noise())[0].copy()
+        """Node values (N,) float32 for one masked input u (N,) of a one-trial backend."""
+        if self.n_trials != 1:
+            raise InputError(f"sim: respond() serves one trial; this backend runs {self.n_trials}")
+        return self.respond_batch(np.reshape(u, (1, -1)))[0]
 
-    def respond_batch(self, U: np.ndarray) -> np.ndarray:
-        """Node values (B, N) for B inputs, one compiled call."""
-        U = np.ascontiguousarray(np.atleast_2d(U), dtype=np.float64)
-        out = np.empty(U.shape, dtype=np.float32)
-        noise = np.zeros(U.shape, dtype=np.float32)
-        if self.settings.noise_std > 0:
-            self.rng.standard_normal(dtype=np.float32, out=noise)
-            noise *= np.float32(self.settings.noise_std)
-        return self._run(U, out, noise)
+    def respond_batch(self, U: np.ndarray, active: Sequence[int] | None = None) -> np.ndarray:
+        """Node values (B, N) float32, row i for trial i's input U[i], in one compiled call.
 
-    @classmethod
-    def lockstep(cls, recipe: Any, rngs: list[np.random.Generator]) -> Any:
-        """T machines of one recipe, one kernel call per step (:mod:`sim_backend.elm_lockstep`)."""
-        from sim_backend.elm_lockstep import SimLockstep
+        ``active``: only those trials (see :meth:`ReservoirBackend.respond_batch`).
+        """
+        U = np.ascontiguousarray(U, dtype=np.float64)
+        if U.shape != (self.n_trials, self.n_nodes):
+            raise InputError(
+                f"sim: inputs must have shape (B, N) = ({self.n_trials}, {self.n_nodes}),"
+                f" got {U.shape}"
+            )
+        if self.n_trials == 1:
+            return self._run(U, self._next_noise(0)[None])
+        noise = self._noise
+        if active is None:
+            for i in range(self.n_trials):
+                noise[i] = self._next_noise(i)
+            return self._run(U, noise)
+        rows = np.asarray(active, dtype=np.int64)
+        for j, i in enumerate(rows):
+            noise[j] = self._next_noise(int(i))
+        out = np.zeros(U.shape, dtype=np.float32)
+        out[rows] = self._run(np.ascontiguousarray(U[rows]), noise[: len(rows)])
+        return out
 
-        return SimLockstep(recipe, rngs)
+    def get_state(self, trial: int = 0) -> dict[str, Any]:
+        """Trial ``trial``'s RNG state plus its drawn, unused noise rows."""
+        return {**super().get_state(trial), "noise_block": self._noise_block[trial].copy(),
+                "noise_row": self._noise_row[trial]}  # fmt: skip
 
-    def get_state(self) -> dict[str, Any]:
-        """RNG state plus the drawn, unused noise rows."""
-        return {**super().get_state(), "noise_block": self._noise_block.copy(),
-                "noise_row": self._noise_row}  # fmt: skip
-
-    def set_state(self, state: dict[str, Any]) -> None:
-        super().set_state(state)
-        self._noise_block[:] = state["noise_block"]
-        self._noise_row = int(state["noise_row"])
+    def set_state(self, state: dict[str, Any], trial: int = 0) -> None:
+        super().set_state(state, trial)
+        self._noise_block[trial] = state["noise_block"]
+        self._noise_row[trial] = int(state["noise_row"])
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labrl.agent import LinearQAgent, epsilon_at, initial_weights
+from labrl.agent import LinearQAgent, Readouts, epsilon_at, initial_weights
 from labrl.replay import ReplayMemory
 from labrl.update_kernel import (
     all_finite,
@@ -133,3 +133,33 @@ def test_learn_moves_q_toward_target():
         agent.learn(m, 8)
     assert agent.q_values(v)[0] == pytest.approx(-1.0, abs=1e-3)
     assert agent.q_values(v)[1] == 0.0
+
+
+@pytest.mark.parametrize("update", ["sequential", "mean"])
+@pytest.mark.parametrize("n_actions", [2, 3, 4])
+def test_readouts_learn_each_trial_as_a_single_readout(update, n_actions):
+    """B readouts in one call: each trial's weights as its own LinearQAgent's, bit for bit;
+    a trial left out does not move; a trial whose weights blow up is reported."""
+    n, b = 50, 16
+    rng = np.random.default_rng(4)
+    w0 = rng.uniform(-0.1, 0.1, (3, n_actions, n)).astype(np.float32)
+    seeds = [7, 8, 9]
+    group = Readouts(w0, [np.random.default_rng(s) for s in seeds], 1e-2, 0.9, update, 40, b)
+    alone = [
+        LinearQAgent(w0[i].copy(), 1e-2, 0.9, np.random.default_rng(s), update)
+        for i, s in enumerate(seeds)
+    ]
+    memories = [memory_with(np.random.default_rng(20 + i), 40, n, n_actions) for i in range(3)]
+    for i, m in enumerate(memories):
+        group.memories[i].load_state(m.state())
+    for step in range(5):
+        trials = [0, 2] if step == 2 else [0, 1, 2]
+        assert group.learn(trials) == []
+        for i in trials:
+            assert alone[i].learn(memories[i], b)
+    for i in range(3):
+        assert np.array_equal(group.weights[i], alone[i].weights), i
+        assert group.agents[i].weights.base is not None  # a view of the stack: acts as trained
+        assert np.array_equal(group.agents[i].weights, group.weights[i])
+    group.memories[1].v[:] = 1e30
+    assert group.learn([0, 1, 2]) == [1]

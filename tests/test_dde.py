@@ -27,6 +27,12 @@ def make(seed: int = 0, reservoir: dict | None = None, **dde) -> DdeBackend:
     return DdeBackend.from_recipe(recipe, np.random.default_rng(seed))
 
 
+def make_group(seeds: list[int], **dde) -> DdeBackend:
+    """A dde backend for one trial per seed, as the loop builds it for a lockstep group."""
+    recipe = validate_recipe({"backend": {"kind": "dde", "dde": dde}}, "<test>")
+    return DdeBackend.from_recipe(recipe, [np.random.default_rng(s) for s in seeds])
+
+
 def masked_inputs(n: int, seed: int = 5, mu: float = 0.6, b: float = 0.8) -> np.ndarray:
     """n inputs of Eq. (1) for random 4-element states: (n, N)."""
     rng = np.random.default_rng(seed)
@@ -178,7 +184,7 @@ def test_no_feedback_constant_input_decays_to_zero():
     v = run(be, np.tile(u, (30, 1)))
     assert np.abs(v[0]).max() > 0.1  # the step goes through at first
     assert np.abs(v[-1]).max() < 1e-6
-    assert be._single.y[0] == pytest.approx(math.cos(math.pi / 4 * 0.7 - math.pi / 4) ** 2)
+    assert be.get_state()["y"] == pytest.approx(math.cos(math.pi / 4 * 0.7 - math.pi / 4) ** 2)
 
 
 def test_rest_is_a_fixed_point():
@@ -303,6 +309,10 @@ def test_wrong_input_shape_is_an_input_error():
         be.respond(np.zeros(599))
     with pytest.raises(InputError):
         be.respond_batch(np.zeros(N))
+    with pytest.raises(InputError):  # one row per trial
+        be.respond_batch(np.zeros((2, N)))
+    with pytest.raises(InputError, match="one trial"):
+        make_group([0, 1]).respond(np.zeros(N))
 
 
 # -- state and episodes --------------------------------------------------------------
@@ -312,15 +322,34 @@ def test_state_round_trip_continues_bit_for_bit():
     a = make(seed=4, noise_strength=1e-6, delay_ns=239.63)
     inputs = masked_inputs(8)
     run(a, inputs[:3])
-    a.respond_batch(inputs[3:5])
     state = pickle.loads(pickle.dumps(a.get_state()))
-    cont_single = run(a, inputs[5:])
-    cont_batch = a.respond_batch(inputs[:2])
+    cont = run(a, inputs[3:])
 
     b = make(seed=99, noise_strength=1e-6, delay_ns=239.63)
     b.set_state(state)
-    assert np.array_equal(run(b, inputs[5:]), cont_single)
-    assert np.array_equal(b.respond_batch(inputs[:2]), cont_batch)
+    assert np.array_equal(run(b, inputs[3:]), cont)
+
+
+def test_a_trials_state_moves_between_a_group_and_a_single_backend():
+    """Trial 1 of a group saved, restored alone (and back into another group's trial 2)."""
+    noisy = {"noise_strength": 1e-6, "delay_ns": 239.63}
+    inputs = masked_inputs(9, seed=3)
+    group = make_group([5, 6, 7], **noisy)
+    for k in range(4):
+        group.respond_batch(inputs[k : k + 3])
+    state = pickle.loads(pickle.dumps(group.get_state(1)))
+    cont = np.stack([group.respond_batch(inputs[k : k + 3]) for k in range(4, 6)])[:, 1]
+
+    alone = make(seed=0, **noisy)
+    alone.set_state(state)
+    assert np.array_equal(run(alone, inputs[5:7]), cont)
+
+    other = make_group([1, 2, 3], **noisy)
+    other.respond_batch(inputs[:3])  # a different past, at another ring index
+    other.set_state(state, 2)
+    got = np.stack([other.respond_batch(np.stack([inputs[0], inputs[1], inputs[k + 1]]))
+                    for k in range(4, 6)])  # fmt: skip
+    assert np.array_equal(got[:, 2], cont)
 
 
 def test_state_from_other_settings_is_rejected():
@@ -340,23 +369,37 @@ def test_reset_modes():
     assert not np.allclose(keep.respond(inputs[0]), first_fresh)
 
 
-# -- batches -------------------------------------------------------------------------
+# -- trials --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n_res", [3, 8])
-def test_batch_equals_individual_reservoirs(n_res):
-    drives = [masked_inputs(4, seed=10 + i) for i in range(n_res)]
-    batch = make()
-    got = np.stack([batch.respond_batch(np.stack([d[t] for d in drives])) for t in range(4)])
+@pytest.mark.parametrize("n_trials", [3, 8])
+def test_each_trial_of_a_group_is_its_seed_alone(n_trials):
+    """Row i: trial i's input, trial i's noise (its own generator), its own episode starts."""
+    noisy = {"noise_strength": 1e-6, "reset_mode": "rest"}
+    drives = [masked_inputs(5, seed=10 + i) for i in range(n_trials)]
+    seeds = [20 + i for i in range(n_trials)]
+    group = make_group(seeds, **noisy)
+    got = []
+    for t in range(5):
+        if t == 3:
+            group.reset([1])  # an episode start of trial 1 only
+        got.append(group.respond_batch(np.stack([d[t] for d in drives])))
+    got = np.stack(got)
     for i, d in enumerate(drives):
-        single = run(make(), d)
-        assert np.array_equal(got[:, i], single)
+        alone = make(seed=seeds[i], **noisy)
+        single = []
+        for t in range(5):
+            if t == 3 and i == 1:
+                alone.reset()
+            single.append(alone.respond(d[t]))
+        assert np.array_equal(got[:, i], np.stack(single)), i
 
 
-def test_batch_size_change_restarts_from_rest():
-    be = make()
-    u = masked_inputs(2)
-    first = be.respond_batch(u)
-    be.respond_batch(u)
-    assert np.array_equal(be.respond_batch(u[:1]), first[:1])  # B changed: new reservoirs
-    assert np.array_equal(be.respond(u[0]), first[0])  # respond's own reservoir is separate
+def test_trials_left_out_draw_no_noise():
+    noisy = {"noise_strength": 1e-6}
+    u = masked_inputs(3)
+    group, alone = make_group([1, 2, 3], **noisy), make(seed=2, **noisy)
+    before = group.get_state(0)["rng"]
+    out = group.respond_batch(u, active=[1, 2])
+    assert group.get_state(0)["rng"] == before  # trial 0 sat out
+    assert np.array_equal(out[1], alone.respond(u[1]))

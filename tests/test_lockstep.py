@@ -1,11 +1,21 @@
-"""Lockstep trials give each trial exactly what it gets alone."""
+"""Lockstep trials (``train_trials``) give each trial exactly what it gets alone, and resume."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numba
 import numpy as np
 import pytest
 
-from labrl.lockstep import train_alone, train_many
+from labrl.backend import ReservoirBackend
+from labrl.errors import DivergenceError, InputError
+from labrl.loop import make_backend, train, train_trials, trial_recipe
 from labrl.recipe import load_recipe
 from labrl.runs import RunDirectory
 from labrl.update_kernel import (
@@ -13,17 +23,53 @@ from labrl.update_kernel import (
     sequential_update_many,
     sequential_update_many_parallel,
 )
-from tests.conftest import LAB_CONFIGS
+from tests.conftest import LAB_CONFIGS, ROOT
+
+#: episodes.csv columns that do not depend on timing
+COLUMNS = ["episode", "return", "steps", "epsilon", "train_return", "total_steps"]
 
 
-def without_timing(rows):
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+@pytest.fixture(autouse=True)
+def one_numba_thread():
+    """The trials' updates on one thread: numba's threads stall when the machine is busy
+    (test_batch_kernel_is_bitwise_the_single_kernel checks the threaded kernel itself)."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)
 
 
-def train_alone_in(tmp_path, recipe, seed):
-    """Train ``seed`` of ``recipe`` as a single run; returns its directory and (closed) backend."""
-    alone = RunDirectory.create(tmp_path / "alone", f"s{seed}")
-    return alone, train_alone(recipe, seed, alone)
+def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{k: r[k] for k in COLUMNS} for r in rows]
+
+
+def train_alone(recipe, seed: int, run_dir: RunDirectory) -> ReservoirBackend:
+    """Seed ``seed`` of ``recipe`` trained as a single run, what its lockstep trial must
+    equal; returns the (closed) backend, whose state the lockstep trial's should match."""
+    r = trial_recipe(recipe, seed)
+    with make_backend(r) as backend, contextlib.suppress(DivergenceError):
+        train(r, backend, run_dir)
+    return backend
+
+
+def train_group(recipe, seeds, dirs, on_episode=None, resume=False) -> list[dict]:
+    """``seeds`` of ``recipe`` in lockstep, trial i in ``dirs[i]``."""
+    with make_backend(recipe, trial_seeds=seeds) as backend:
+        return train_trials(
+            [trial_recipe(recipe, s) for s in seeds], backend, dirs, on_episode, resume
+        )
+
+
+def make_dirs(parent, seeds) -> list[RunDirectory]:
+    return [RunDirectory.create(parent, f"s{s}") for s in seeds]
+
+
+def assert_same_trials(dirs, refs, episodes: int) -> None:
+    """Same episodes.csv (but wall_s) and the same final weights."""
+    for d, ref in zip(dirs, refs, strict=True):
+        assert without_timing(d.read_episodes()) == without_timing(ref.read_episodes()), d.path
+        assert len(d.read_episodes()) == episodes
+        assert np.array_equal(d.load_checkpoint(episodes)[1], ref.load_checkpoint(episodes)[1])
 
 
 @pytest.mark.parametrize(
@@ -58,58 +104,167 @@ MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "ru
     [
         ["run.episodes=25"],
         ["run.episodes=25", "reservoir.mask_seed=null"],
+        ["run.episodes=12", "agent.update=mean", "agent.alpha=1e-2"],
         MOUNTAINCAR,
         [*MOUNTAINCAR, "agent.bootstrap_truncated=false"],
     ],
     ids=[
         "cartpole-2-actions",
         "cartpole-mask-per-seed",
+        "cartpole-mean-update",
         "mountaincar-3",
         "mountaincar-time-limit-terminal",
     ],
 )
-def test_train_many_equals_each_seed_alone(tmp_path, overrides):
-    recipe = load_recipe(None, [*overrides, "run.state_interval_s=0"])
+def test_train_trials_equals_each_seed_alone(tmp_path, overrides):
+    recipe = load_recipe(None, [*overrides, "run.state_interval_s=1e9"])
     seeds = [0, 5, 9]
     last = recipe.run.episodes
-    dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
-    summaries = train_many(recipe, seeds, dirs)
+    dirs = make_dirs(tmp_path / "lockstep", seeds)
+    summaries = train_group(recipe, seeds, dirs)
     assert [s["status"] for s in summaries] == ["completed"] * 3
-    for s, d in zip(seeds, dirs, strict=True):
-        alone, _ = train_alone_in(tmp_path, recipe, s)
-        assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
-        assert np.array_equal(d.load_checkpoint(last)[1], alone.load_checkpoint(last)[1])
-        assert d.read_summary()["episodes"] == last
+    assert all(s["lockstep_trials"] == 3 and s["episodes"] == last for s in summaries)
+    assert [s["seed"] for s in summaries] == seeds
+    alone = make_dirs(tmp_path / "alone", seeds)
+    for s, d in zip(seeds, alone, strict=True):
+        train_alone(recipe, s, d)
+    assert_same_trials(dirs, alone, last)
     # the trials differ from each other (different seeds)
     assert not np.array_equal(dirs[0].load_checkpoint(last)[1], dirs[1].load_checkpoint(last)[1])
 
 
 def test_a_diverging_trial_stops_alone(tmp_path):
-    recipe = load_recipe(None, ["run.episodes=6", "agent.alpha=5", "agent.batch=32"])
-    dirs = [RunDirectory.create(tmp_path, f"s{s}") for s in (0, 1)]
-    summaries = train_many(recipe, [0, 1], dirs)
-    assert {s["status"] for s in summaries} == {"diverged"}
-
-
-@pytest.mark.parametrize(
-    "extra",
-    [[], ["backend.dde.noise_strength=1e-6", "backend.dde.reset_mode=rest"]],
-    ids=["keep", "noisy-rest"],
-)
-def test_dde_lockstep_equals_each_seed_alone(tmp_path, extra):
-    recipe = load_recipe(
-        str(LAB_CONFIGS / "mountaincar_dde.yaml"),
-        ["run.episodes=3", "run.state_interval_s=0", "agent.batch=32", *extra],
-    )
-    seeds = [0, 1]
-    dirs = [RunDirectory.create(tmp_path / "lockstep", f"s{s}") for s in seeds]
-    train_many(recipe, seeds, dirs)
-    for s, d in zip(seeds, dirs, strict=True):
-        alone, be = train_alone_in(tmp_path, recipe, s)
+    # at this step size seeds 2 and 5 diverge within 8 episodes, seed 0 does not
+    recipe = load_recipe(None, ["run.episodes=8", "agent.alpha=0.007", "agent.batch=32"])
+    seeds = [0, 2, 5]
+    dirs = make_dirs(tmp_path / "lockstep", seeds)
+    summaries = train_group(recipe, seeds, dirs)
+    assert [s["status"] for s in summaries] == ["completed", "diverged", "diverged"]
+    assert summaries[0]["episodes"] == 8 > summaries[1]["episodes"]
+    for s, d in zip(seeds, dirs, strict=True):  # the same episodes as alone, up to divergence
+        alone = RunDirectory.create(tmp_path / "alone", f"s{s}")
+        train_alone(recipe, s, alone)
         assert without_timing(d.read_episodes()) == without_timing(alone.read_episodes())
-        assert np.array_equal(d.load_checkpoint(3)[1], alone.load_checkpoint(3)[1])
-        # the saved state resumes as a single run would
-        state = d.load_state()["backend"]
-        ref = be.get_state()
-        assert np.array_equal(state["single"]["x_history"], ref["single"]["x_history"])
-        assert np.array_equal(state["single"]["y"], ref["single"]["y"])
+
+
+@pytest.mark.parametrize("state_interval_s", [0, 1e9], ids=["state-every-episode", "state-rare"])
+def test_an_interrupted_group_resumes_each_trial(tmp_path, state_interval_s):
+    """Stopped after 14 rows in all (trials at different episodes), then resumed: the same
+    episodes as an uninterrupted group and as each seed alone. With a rare state the
+    trials re-play from their first episode (the state is saved after it)."""
+    recipe = load_recipe(None, ["run.episodes=10", f"run.state_interval_s={state_interval_s}"])
+    seeds = [1, 2, 3, 4]
+    rows = []
+
+    def stop_after_14(i: int, row: dict) -> None:
+        rows.append((i, row["episode"]))
+        if len(rows) == 14:
+            raise KeyboardInterrupt
+
+    dirs = make_dirs(tmp_path / "resumed", seeds)
+    with pytest.raises(KeyboardInterrupt):
+        train_group(recipe, seeds, dirs, stop_after_14)
+    saved = [d.load_state()["episode"] for d in dirs]
+    assert len(set(saved)) > 1 or state_interval_s > 0  # the trials stopped at different points
+    assert all(1 <= n < 10 for n in saved)
+    summaries = train_group(recipe, seeds, dirs, resume=True)
+    assert [s["status"] for s in summaries] == ["completed"] * 4
+
+    whole = make_dirs(tmp_path / "whole", seeds)
+    train_group(recipe, seeds, whole)
+    assert_same_trials(dirs, whole, 10)
+    alone = make_dirs(tmp_path / "alone", seeds)
+    for s, d in zip(seeds, alone, strict=True):
+        train_alone(recipe, s, d)
+    assert_same_trials(dirs, alone, 10)
+    # resumed again, every trial has finished: each only reports its summary
+    again = train_group(recipe, seeds, dirs, resume=True)
+    assert [s["episodes"] for s in again] == [10] * 4
+    assert_same_trials(dirs, whole, 10)
+
+
+def test_an_interrupted_dde_group_resumes_each_trial(tmp_path):
+    recipe = load_recipe(
+        str(LAB_CONFIGS / "cartpole_dde.yaml"),
+        ["run.episodes=6", "run.state_interval_s=0", "agent.batch=32",
+         "backend.dde.noise_strength=1e-6", "backend.dde.reset_mode=rest"],
+    )  # fmt: skip
+    seeds = [0, 1, 2]
+    count = []
+
+    def stop_after_8(i: int, row: dict) -> None:
+        count.append(i)
+        if len(count) == 8:
+            raise KeyboardInterrupt
+
+    dirs = make_dirs(tmp_path / "resumed", seeds)
+    with pytest.raises(KeyboardInterrupt):
+        train_group(recipe, seeds, dirs, stop_after_8)
+    train_group(recipe, seeds, dirs, resume=True)
+    alone = make_dirs(tmp_path / "alone", seeds)
+    for s, d in zip(seeds, alone, strict=True):
+        be = train_alone(recipe, s, d)
+        # the group's saved state of the trial is that of the run alone
+        state, ref = dirs[seeds.index(s)].load_state()["backend"], be.get_state()
+        assert state["rng"] == ref["rng"] and state["y"] == ref["y"]
+        assert np.array_equal(state["x_history"], ref["x_history"])
+    assert_same_trials(dirs, alone, 6)
+
+
+GROUP_SCRIPT = """
+import sys
+from pathlib import Path
+from labrl.loop import make_backend, train_trials, trial_recipe
+from labrl.recipe import load_recipe
+from labrl.runs import RunDirectory
+
+recipe = load_recipe(None, ["run.episodes=12", "run.state_interval_s=0"])
+seeds = [1, 2, 3, 4]
+dirs = [RunDirectory(Path(p)) for p in sys.argv[1:]]
+with make_backend(recipe, trial_seeds=seeds) as backend:
+    train_trials([trial_recipe(recipe, s) for s in seeds], backend, dirs, resume=True)
+"""
+
+
+def test_a_sigkilled_group_resumes_each_trial(tmp_path):
+    seeds = [1, 2, 3, 4]
+    dirs = make_dirs(tmp_path / "killed", seeds)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", GROUP_SCRIPT, *(str(d.path) for d in dirs)], env=env
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while sum(len(d.read_episodes()) for d in dirs) < 16 and proc.poll() is None:
+            assert time.monotonic() < deadline, "the group did not progress"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, "the group ended before it was killed"
+    assert all(len(d.read_episodes()) < 12 for d in dirs)
+    recipe = load_recipe(None, ["run.episodes=12", "run.state_interval_s=0"])
+    train_group(recipe, seeds, dirs, resume=True)
+    whole = make_dirs(tmp_path / "whole", seeds)
+    train_group(recipe, seeds, whole)
+    assert_same_trials(dirs, whole, 12)
+
+
+def test_a_backend_of_one_trial_refuses_a_group(tmp_path):
+    recipe = load_recipe(str(LAB_CONFIGS / "cartpole_awg_osc.yaml"))
+    with pytest.raises(InputError, match="--lockstep needs a backend.*awg-osc"):
+        make_backend(recipe, trial_seeds=[0, 1])
+    one = make_backend(recipe)  # built, not opened: nothing is sent
+    recipes = [trial_recipe(recipe, s) for s in (0, 1)]
+    with pytest.raises(InputError, match="--lockstep needs a backend.*awg-osc"):
+        train_trials(recipes, one, make_dirs(tmp_path, [0, 1]))
+
+
+def test_trials_must_differ_only_in_seed(tmp_path):
+    recipe = load_recipe(None, ["run.episodes=2"])
+    other = load_recipe(None, ["run.episodes=2", "agent.alpha=1e-3", "run.seed=1"])
+    with make_backend(recipe, trial_seeds=[0, 1]) as backend:
+        with pytest.raises(InputError, match="only in run.seed"):
+            train_trials([recipe, other], backend, make_dirs(tmp_path, [0, 1]))
+        with pytest.raises(InputError, match="run directories"):
+            train_trials([recipe, trial_recipe(recipe, 1)], backend, make_dirs(tmp_path, [0]))

@@ -1,39 +1,82 @@
-"""play_episode(): what one episode stores in the replay memory at its end."""
+"""The step loop with one trial (``train``): episode ends, divergence, resume."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from labrl.backend import get_backend
-from labrl.loop import Seeds, make_encoder, make_learner, play_episode
+from labrl.errors import DivergenceError
+from labrl.loop import ma100_last, make_backend, train
 from labrl.recipe import load_recipe
-from labrl.task import make_env
+from labrl.runs import RunDirectory
+
+
+def train_run(tmp_path, overrides, name="run", on_episode=None, resume=False, run_dir=None):
+    recipe = load_recipe(None, overrides)
+    run_dir = run_dir or RunDirectory.create(tmp_path, name)
+    with make_backend(recipe) as backend:
+        summary = train(recipe, backend, run_dir, on_episode, resume)
+    return run_dir, summary
 
 
 @pytest.mark.parametrize("bootstrap_truncated", [True, False])
-def test_time_limit_is_terminal_only_when_the_recipe_says_so(bootstrap_truncated):
+def test_time_limit_is_terminal_only_when_the_recipe_says_so(tmp_path, bootstrap_truncated):
     # MountainCar never reaches the flag in 6 steps: the episode ends by its time limit
-    recipe = load_recipe(
-        None,
+    run_dir, summary = train_run(
+        tmp_path,
         [
             "env.id=MountainCar-v0",
             "env.kwargs={max_episode_steps: 6}",
             f"agent.bootstrap_truncated={str(bootstrap_truncated).lower()}",
             "agent.batch=2",
+            "run.episodes=1",
         ],
     )
-    env = make_env(recipe)
-    encoder = make_encoder(recipe, env)
-    seeds = Seeds(0)
-    backend = get_backend("sim").from_recipe(recipe, seeds.backend())
-    backend.open()
-    agent, memory = make_learner(recipe, seeds, 3, recipe.reservoir.nodes)
-    steps, reward_sum = play_episode(env, encoder, backend, agent, 1.0, 0, memory, recipe.agent)
-    backend.close()
-    assert (steps, reward_sum, memory.size) == (6, -6.0, 6)
+    assert summary["episodes"] == 1 and summary["status"] == "completed"
+    (row,) = run_dir.read_episodes()
+    assert (row["steps"], row["return"], row["total_steps"]) == ("6", "-6.0", "6")
+    memory = run_dir.load_state()["memory"]  # saved at the last episode
+    assert memory["size"] == 6
     # only the time-limit step may be stored as terminal, and only when asked
-    assert not memory.terminated[:5].any()
-    assert bool(memory.terminated[5]) is (not bootstrap_truncated)
+    assert not memory["terminated"][:5].any()
+    assert bool(memory["terminated"][5]) is (not bootstrap_truncated)
     # the stored next state is the one the next step acted on
-    assert np.array_equal(memory.v_next[:5], memory.v[1:6])
+    assert np.array_equal(memory["v_next"][:5], memory["v"][1:6])
+
+
+def test_diverging_weights_stop_the_run_before_the_episode_is_recorded(tmp_path):
+    rd = RunDirectory.create(tmp_path, "run")
+    with pytest.raises(DivergenceError, match="NaN/inf at step"):
+        train_run(tmp_path, ["run.episodes=6", "agent.alpha=5", "agent.batch=32"], run_dir=rd)
+    rows = rd.read_episodes()
+    assert len(rows) < 6
+    _, weights = rd.load_checkpoint()
+    assert np.isfinite(weights).all()  # checkpoints hold only finite weights
+
+
+def test_an_interrupted_run_resumes_bit_for_bit(tmp_path):
+    overrides = ["run.episodes=12", "run.state_interval_s=1e9"]
+
+    def stop_at_7(row):
+        if row["episode"] == 7:
+            raise KeyboardInterrupt
+
+    rd = RunDirectory.create(tmp_path, "resumed")
+    with pytest.raises(KeyboardInterrupt):
+        train_run(tmp_path, overrides, on_episode=stop_at_7, run_dir=rd)
+    assert rd.load_state()["episode"] == 1  # the state is saved after the first episode
+    _, summary = train_run(tmp_path, overrides, resume=True, run_dir=rd)
+    whole, _ = train_run(tmp_path, overrides, name="whole")
+    cols = ["episode", "return", "steps", "epsilon", "train_return", "total_steps"]
+    assert [[r[c] for c in cols] for r in rd.read_episodes()] == [
+        [r[c] for c in cols] for r in whole.read_episodes()
+    ]
+    assert np.array_equal(rd.load_checkpoint(12)[1], whole.load_checkpoint(12)[1])
+    assert summary["episodes"] == 12
+
+
+def test_ma100_last_is_the_mean_of_the_last_hundred():
+    returns = [float(x) for x in range(150)]
+    assert ma100_last(returns) == pytest.approx(np.mean(returns[-100:]))
+    assert ma100_last(returns[:3]) == pytest.approx(1.0)
+    assert np.isnan(ma100_last([]))

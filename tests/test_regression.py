@@ -46,6 +46,17 @@ CASES: dict[str, tuple[str | None, list[str], list[int] | None]] = {
 COLUMNS = ["episode", "return", "steps", "epsilon", "train_return", "total_steps"]
 
 
+@pytest.fixture(autouse=True)
+def one_numba_thread():
+    """Lockstep updates on one thread (the same bits): numba's threads stall on a busy machine."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)
+
+
 def _rows(run_dir) -> list[dict[str, str]]:
     return [{k: row[k] for k in COLUMNS} for row in run_dir.read_episodes()]
 

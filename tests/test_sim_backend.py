@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from labrl.backend import get_backend
+from labrl.errors import InputError
 from labrl.recipe import load_recipe
 from sim_backend.elm import SimBackend
 from sim_backend.optics import model_phase, mzm_transmission, node_mean_lowpass
@@ -64,17 +65,42 @@ def test_adc_quantises_to_its_levels_and_clips():
     assert v.max() == pytest.approx(1.1, abs=1e-6)  # 1 + 0.3 clipped at the top of the range
 
 
-def test_batch_equals_rows_without_noise_and_rng_state_round_trips():
-    rng = np.random.default_rng(2)
-    U = rng.uniform(-2, 2, (5, 600))
-    b = sim(*CLEAN)
-    np.testing.assert_array_equal(b.respond_batch(U), np.stack([b.respond(u) for u in U]))
+def test_rng_state_round_trips():
+    u = np.random.default_rng(2).uniform(-2, 2, 600)
     noisy = sim(seed=7)
     state = noisy.get_state()
-    first = noisy.respond(U[0])
+    first = noisy.respond(u)
     noisy.set_state(state)
-    np.testing.assert_array_equal(noisy.respond(U[0]), first)
-    assert not np.array_equal(noisy.respond(U[0]), first)  # noise moves on
+    np.testing.assert_array_equal(noisy.respond(u), first)
+    assert not np.array_equal(noisy.respond(u), first)  # noise moves on
+
+
+def group(seeds: list[int], *overrides: str) -> SimBackend:
+    recipe = load_recipe(None, list(overrides))
+    return SimBackend.from_recipe(recipe, [np.random.default_rng(s) for s in seeds])
+
+
+def test_each_trial_of_a_group_is_its_seed_alone():
+    """Row i has trial i's noise, from its own generator, past a noise block's end (64 inputs);
+    a trial left out draws none; its state is a one-trial backend's."""
+    seeds = [3, 4, 5]
+    U = np.random.default_rng(2).uniform(-2, 2, (len(seeds), 600))
+    together = group(seeds)
+    alone = [sim(seed=s) for s in seeds]
+    for step in range(70):
+        active = [0, 2] if step == 30 else None  # trial 1 sits out one step
+        got = together.respond_batch(U, active)
+        for i, be in enumerate(alone):
+            if active is None or i in active:
+                np.testing.assert_array_equal(got[i], be.respond(U[i]))
+    for i, be in enumerate(alone):
+        a, b = together.get_state(i), be.get_state()
+        assert a["rng"] == b["rng"] and a["noise_row"] == b["noise_row"]
+        np.testing.assert_array_equal(a["noise_block"], b["noise_block"])
+    with pytest.raises(InputError, match="one trial"):
+        together.respond(U[0])
+    with pytest.raises(InputError):
+        together.respond_batch(U[:2])
 
 
 def test_describe_names_model_and_settings():
