@@ -11,6 +11,7 @@ A figure is ``{"median": x, "min": x, "max": x, "unit": "..."}`` (DESIGN.md,
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from importlib.metadata import entry_points
@@ -87,51 +88,56 @@ def agent_update_figure(quick: bool = False, n_actions: int = 2, n_nodes: int = 
     )
 
 
+class _Measured(Exception):
+    """Ends the training run of :func:`training_throughput` once its repeats are timed."""
+
+
 def training_throughput(
     overrides: list[str], quick: bool = False, steps_per_repeat: int | None = None
 ) -> Figure:
     """Environment steps per second of full training steps (encode, respond, act, step,
-    store, Eq. (4)), with the replay memory full, outside any run-directory I/O."""
-    from labrl.agent import epsilon_at
-    from labrl.loop import Seeds, make_backend, make_encoder, make_learner, play_episode
+    store, Eq. (4)) through :func:`labrl.loop.train`, with the replay memory full.
+
+    Each repeat is timed from one episode end to the first one at least
+    ``steps_per_repeat`` steps later; the run records its episodes but saves
+    no checkpoint and no state after its first episode.
+    """
+    import tempfile
+
+    from labrl.loop import make_backend, train
     from labrl.recipe import load_recipe
-    from labrl.task import make_env
+    from labrl.runs import RunDirectory
 
-    recipe = load_recipe(None, overrides)
-    seeds = Seeds(recipe.run.seed)
-    env = make_env(recipe)
-    backend = make_backend(recipe)
-    backend.open()
-    try:
-        encoder = make_encoder(recipe, env)
-        ag = recipe.agent
-        agent, memory = make_learner(recipe, seeds, int(env.action_space.n), backend.n_nodes)
-        episode = 0
+    recipe = load_recipe(
+        None,
+        [*overrides, "run.episodes=10000000", "run.checkpoint_every=10000000",
+         "run.state_interval_s=1e9"],
+    )  # fmt: skip
+    warmup = recipe.agent.memory + 200  # compile, fill the memory
+    per = steps_per_repeat or (1000 if quick else 4000)
+    repeats = 2 if quick else 5
+    rates: list[float] = []
+    mark: tuple[int, float] | None = None  # (total steps, time) where the timed repeat began
 
-        def play(min_steps: int) -> int:
-            nonlocal episode
-            done = 0
-            while done < min_steps:
-                eps = epsilon_at(episode, ag.epsilon_min, ag.epsilon_decay)
-                steps, _ = play_episode(
-                    env, encoder, backend, agent, eps, seeds.env_reset_seed(episode),
-                    memory, ag,
-                )  # fmt: skip
-                done += steps
-                episode += 1
-            return done
+    def on_episode(row: dict[str, Any]) -> None:
+        nonlocal mark
+        steps, now = int(row["total_steps"]), time.perf_counter()
+        if mark is None:
+            if steps >= warmup:
+                mark = (steps, now)
+        elif steps - mark[0] >= per:
+            rates.append((steps - mark[0]) / (now - mark[1]))
+            mark = (steps, now)
+            if len(rates) == repeats:
+                raise _Measured
 
-        play(ag.memory + 200)  # warm-up: compile, fill the memory
-        per = steps_per_repeat or (1000 if quick else 4000)
-        rates = []
-        for _ in range(2 if quick else 5):
-            t0 = time.perf_counter()
-            n = play(per)
-            rates.append(n / (time.perf_counter() - t0))
-        return figure(rates, "steps/s")
-    finally:
-        backend.close()
-        env.close()
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        make_backend(recipe) as backend,
+        contextlib.suppress(_Measured),
+    ):
+        train(recipe, backend, RunDirectory.create(tmp, "bench"), on_episode)
+    return figure(rates, "steps/s")
 
 
 def core_figures(backend: str | None, quick: bool) -> dict[str, Figure]:
@@ -186,25 +192,28 @@ def lockstep_throughput(
 
 
 def _lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
-    """Aggregate steps/s of ``seeds`` trained together (:func:`labrl.lockstep.train_many`)."""
-    from labrl.lockstep import train_many
+    """Aggregate steps/s of ``seeds`` trained together (:func:`labrl.loop.train_trials`)."""
+    from labrl.loop import make_backend, train_trials, trial_recipe
     from labrl.runs import RunDirectory
 
     t0 = time.perf_counter()
     dirs = [RunDirectory.create(out, f"s{s}") for s in seeds]
-    train_many(recipe, seeds, dirs)
+    with make_backend(recipe, trial_seeds=seeds) as backend:
+        train_trials([trial_recipe(recipe, s) for s in seeds], backend, dirs)
     steps = sum(int(d.read_episodes()[-1]["total_steps"]) for d in dirs)
     return steps / (time.perf_counter() - t0)
 
 
 def _alone_rate(recipe: Any, seeds: list[int], out: Any) -> float:
     """Aggregate steps/s of ``seeds`` trained one after another, each as ``labrl run`` does."""
-    from labrl.lockstep import train_alone
+    from labrl.loop import make_backend, train, trial_recipe
     from labrl.runs import RunDirectory
 
     t0, steps = time.perf_counter(), 0
     for s in seeds:
         d = RunDirectory.create(out, f"s{s}")
-        train_alone(recipe, s, d)
+        r = trial_recipe(recipe, s)
+        with make_backend(r) as backend:
+            train(r, backend, d)
         steps += int(d.read_episodes()[-1]["total_steps"])
     return steps / (time.perf_counter() - t0)

@@ -3,7 +3,7 @@
 - ``dde.respond_us``: one ``respond`` call, one 240 ns input (600 nodes) at
   ``samples_per_node`` 8, i.e. 4,800 integration steps, Table 2's settings.
 - ``dde.respond_batch_us_per_input.B1`` / ``.B16`` / ``.B64``: one
-  ``respond_batch`` call of B reservoirs in lockstep, divided by B.
+  ``respond_batch`` call of a backend for B trials, divided by B.
 - ``dde.simulated_s_per_wall_s``: simulated time per wall-clock second for
   one reservoir (240 ns / ``dde.respond_us``); ``.B64``: reservoir-seconds per
   second with 64 in lockstep.
@@ -18,12 +18,12 @@ from labrl.recipe import validate_recipe
 from sim_backend.dde import DdeBackend
 
 
-def _backend() -> DdeBackend:
+def _backend(trials: int = 1) -> DdeBackend:
     recipe = validate_recipe(
         {"reservoir": {"input_scale": 0.6, "input_bias": 0.8}, "backend": {"kind": "dde"}},
         "<bench>",
     )
-    return DdeBackend.from_recipe(recipe, np.random.default_rng(0))
+    return DdeBackend.from_recipe(recipe, [np.random.default_rng(i) for i in range(trials)])
 
 
 def _scaled(fig: Figure, fn, unit: str) -> Figure:
@@ -53,7 +53,10 @@ def figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     for size in (1, 16, 64):
         batch = inputs[:size].copy()
         calls = max(2, (40 if quick else 400) // size)
-        fig = time_per_call(lambda b=batch: be.respond_batch(b), calls=calls, repeats=repeats)
+        many = _backend(size)  # one reservoir per trial
+        fig = time_per_call(
+            lambda b=batch, m=many: m.respond_batch(b), calls=calls, repeats=repeats
+        )
         out[f"dde.respond_batch_us_per_input.B{size}"] = _scaled(fig, lambda t, n=size: t / n, "us")
     out["dde.simulated_s_per_wall_s"] = _scaled(
         out["dde.respond_us"], lambda t: period_s / (t * 1e-6), "s/s"
