@@ -463,7 +463,7 @@ def _base_row(spec: TrialSpec) -> dict[str, Any]:
 
 
 def run_trials_lockstep(specs: list[TrialSpec]) -> list[dict[str, Any]]:
-    """Run several seeds of one grid point together (:func:`labrl.lockstep.train_many`).
+    """Run several seeds of one grid point together (:func:`labrl.loop.train_trials`).
 
     Each trial sees exactly what it would see alone (same episodes.csv but
     ``wall_s``); the reservoirs of all trials answer in one batched call per
@@ -476,7 +476,7 @@ def run_trials_lockstep(specs: list[TrialSpec]) -> list[dict[str, Any]]:
     t0 = time.perf_counter()
     rows = [_base_row(s) for s in specs]
     try:
-        from labrl.lockstep import train_many
+        from labrl.loop import make_backend, train_trials, trial_recipe
         from labrl.plots import plot_rewards
         from labrl.runs import RunDirectory
         from labrl.task import reward_threshold
@@ -501,7 +501,14 @@ def run_trials_lockstep(specs: list[TrialSpec]) -> list[dict[str, Any]]:
             todo.append(i)
             dirs.append(rd)
         if todo:
-            train_many(recipes[todo[0]], [specs[i].seed for i in todo], dirs)
+            seeds = [specs[i].seed for i in todo]
+            group = [trial_recipe(recipes[todo[0]], seed) for seed in seeds]
+            for r, rd in zip(group, dirs, strict=True):
+                rd.write_recipe(r.to_yaml())
+            with make_backend(group[0], trial_seeds=seeds) as backend:
+                summaries = train_trials(group, backend, dirs)
+            for rd, summary in zip(dirs, summaries, strict=True):
+                rd.write_summary(summary)
         threshold = reward_threshold(recipes[0].env.id)
         for i, spec in enumerate(specs):
             rd = RunDirectory(Path(spec.run_dir))
@@ -966,7 +973,7 @@ def register_sweep(app: typer.Typer) -> None:
         lockstep: Annotated[
             int,
             typer.Option(
-                min=1, help="train up to K seeds of a grid point together in one task (train_many)"
+                min=1, help="train up to K seeds of a grid point together in one task (lockstep)"
             ),
         ] = 1,
         set_: Annotated[
