@@ -461,7 +461,7 @@ class AwgOscBackend(ReservoirBackend):
                 if attempt:
                     log.error("awg-osc: could not switch the AWG output off: %s", exc)
 
-    def reset(self) -> None:
+    def reset(self, trials: Any = None) -> None:
         """Start of an episode: nothing to do (no feedback loop in the experiment)."""
 
     # -- one step ----------------------------------------------------------------
