@@ -129,9 +129,7 @@ class Readouts:
         self._index = np.zeros((n_trials, batch), dtype=np.int64)
         self._all = np.arange(n_trials, dtype=np.int64)
         self._scratch = np.zeros_like(self.weights[0])
-        # numba's threads (NUMBA_NUM_THREADS; a sweep worker gets its share of the
-        # cores) split the trials' updates; the result is the same either way
-        self._threads = numba.get_num_threads()
+        self._threads = 0  # numba's threads, asked when two trials first learn together
 
     def learn(self, trials: list[int]) -> list[int]:
         """One minibatch of Eq. (4) for each of ``trials`` (ascending); returns those whose
@@ -141,8 +139,13 @@ class Readouts:
             index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
         if self.update_rule == "sequential":
             learners = self._all if len(trials) == len(self._all) else np.asarray(trials, np.int64)
-            many = len(trials) > 1 and self._threads > 1
-            update = sequential_update_many_parallel if many else sequential_update_many
+            update = sequential_update_many
+            if len(trials) > 1:
+                # numba's threads (NUMBA_NUM_THREADS; a sweep worker gets its share of
+                # the cores) split the trials' updates; the result is the same either way
+                self._threads = self._threads or numba.get_num_threads()
+                if self._threads > 1:
+                    update = sequential_update_many_parallel
             update(w, bank.v, bank.action, bank.reward, bank.v_next, bank.terminated, index,
                    learners, self.alpha, self.gamma)  # fmt: skip
         else:

@@ -13,6 +13,10 @@ without touching labrl::
     [project.entry-points."labrl.backends"]
     my-rig = "my_lab.rig:MyRigBackend"
 
+One instance serves B >= 1 trials of one recipe in lockstep, one noise
+generator per trial; ``respond_batch`` answers all of them in one call, row i
+for trial i (:class:`ReservoirBackend`, "Trials").
+
 Node-state scale, so that a recipe's ``alpha`` means the same everywhere:
 ``sim`` and ``awg-osc`` return the detected power as a fraction of the
 modulator's peak transmission (cos^2 in [0, 1], plus noise); ``dde`` returns

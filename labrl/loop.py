@@ -113,14 +113,6 @@ def make_learner(
     return agent, ReplayMemory(ag.memory, n_nodes)
 
 
-def stored_terminated(terminated: bool, truncated: bool, bootstrap_truncated: bool) -> bool:
-    """The replay memory's ``terminated`` flag of a step (no max term in Eq. (4) if True).
-
-    A time limit bootstraps unless ``agent.bootstrap_truncated`` is false.
-    """
-    return terminated or (truncated and not bootstrap_truncated)
-
-
 @dataclass(eq=False)
 class Trial:
     """One trial of the loop: its task, readout and records, and the episode in progress."""
@@ -145,10 +137,6 @@ class Trial:
     steps: int = 0
     reward_sum: float = 0.0
     started_s: float = 0.0
-    action: int = 0
-    reward: float = 0.0
-    terminated: bool = False  # as stored: no bootstrap in Eq. (4)
-    ended: bool = False
 
     def state(self, backend: ReservoirBackend) -> dict[str, Any]:
         """Everything ``--resume`` needs to continue this trial bit for bit."""
@@ -205,6 +193,7 @@ def _play(
     recipe = trials[0].recipe
     ag, run = recipe.agent, recipe.run
     score = standard_score(recipe.env.id)
+    learn_start, bootstrap_truncated = ag.learning_starts, ag.bootstrap_truncated
     n_trials, n_nodes = backend.n_trials, backend.n_nodes
     U = np.zeros((n_trials, n_nodes))  # each trial's masked input, Eq. (1)
     V = np.zeros((n_trials, n_nodes), dtype=np.float32)  # each trial's node states v_n
@@ -214,12 +203,13 @@ def _play(
 
     while running:
         # -- one step per trial: an episode start, or act (Eq. (3)) and env.step
-        starting = [t.index for t in running if t.starting]
-        if starting:
-            backend.reset(starting)
+        stepped = []  # (trial, a_n, r_{n+1}, terminal for Eq. (4), the episode is over)
         for t in running:
+            i = t.index
             if t.starting:
                 obs, _ = t.env.reset(seed=t.seeds.env_reset_seed(t.episode))
+                backend.reset([i])
+                t.starting = False
                 t.epsilon = (
                     epsilon_at(t.episode, ag.epsilon_min, ag.epsilon_decay)
                     if epsilon is None
@@ -227,28 +217,27 @@ def _play(
                 )
                 t.steps, t.reward_sum, t.started_s = 0, 0.0, time.perf_counter()
             else:
-                t.action = t.agent.act(V[t.index], t.epsilon)
-                obs, t.reward, terminated, truncated, _ = t.env.step(t.action)
-                t.terminated = stored_terminated(terminated, truncated, ag.bootstrap_truncated)
-                t.ended = terminated or truncated
+                action = t.agent.act(V[i], t.epsilon)
+                obs, reward, terminated, truncated, _ = t.env.step(action)
                 t.steps += 1
-                t.reward_sum += t.reward
-            U[t.index] = t.encoder.encode(obs)
+                t.reward_sum += reward
+                # gymnasium >= 1.0: a time limit bootstraps unless the recipe says not to
+                terminal = terminated or (truncated and not bootstrap_truncated)
+                stepped.append((t, action, reward, terminal, terminated or truncated))
+            U[i] = t.encoder.encode(obs)
         # -- the reservoir's answer for every trial, Eq. (1)-(2); float32 from here on
         # (the replay memory's and the readout's type) whatever the backend returns
         V_next = np.asarray(backend.respond_batch(U, active), dtype=np.float32)
         # -- store the transition; Eq. (4) for the trials with enough stored
-        learners, stopped = [], False
-        for t in running:
-            if t.starting:
-                t.starting = False
-            elif t.memory is not None:
+        stopped = False
+        if readouts is not None:
+            learners = []
+            for t, action, reward, terminal, _ in stepped:
                 i = t.index
-                t.memory.add(V[i], t.action, t.reward, V_next[i], t.terminated)
-                if t.memory.size >= ag.learning_starts:
+                t.memory.add(V[i], action, reward, V_next[i], terminal)
+                if t.memory.size >= learn_start:
                     learners.append(i)
-        if learners:
-            for i in readouts.learn(learners):
+            for i in readouts.learn(learners) if learners else ():
                 t, stopped = trials[i], True
                 t.status = "diverged"
                 t.message = (
@@ -258,10 +247,9 @@ def _play(
         V = V_next
         # -- episode end: record, then checkpoint, then state (rows past the saved
         # state are dropped on resume and re-played, bit for bit on a simulated backend)
-        for t in running:
-            if not t.ended or t.status != "running":
+        for t, *_, over in stepped:
+            if not over or t.status != "running":
                 continue
-            t.ended = False
             t.total_steps += t.steps
             row = episode_row(
                 t.episode, score(t.steps, t.reward_sum), t.steps, t.epsilon, t.reward_sum,
