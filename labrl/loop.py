@@ -247,7 +247,7 @@ def _play(
         V = V_next
         # -- episode end: record, then checkpoint, then state (rows past the saved
         # state are dropped on resume and re-played, bit for bit on a simulated backend)
-        for t, *_, over in stepped:
+        for t, _, _, _, over in stepped:
             if not over or t.status != "running":
                 continue
             t.total_steps += t.steps

@@ -133,6 +133,7 @@ class SimBackend(ReservoirBackend):
         # Next unused row of each trial's block; a full block is drawn when it is used up.
         self._noise_row = [self.NOISE_BLOCK if self._noisy else 0] * self.n_trials
         self._noise = np.zeros((self.n_trials, self.n_nodes), dtype=np.float32)
+        self._shape = (self.n_trials, self.n_nodes)
 
     def _next_noise(self, trial: int) -> np.ndarray:
         """Noise for trial ``trial``'s next input, (N,): the next row of its block."""
@@ -176,7 +177,7 @@ class SimBackend(ReservoirBackend):
         ``active``: only those trials (see :meth:`ReservoirBackend.respond_batch`).
         """
         U = np.ascontiguousarray(U, dtype=np.float64)
-        if U.shape != (self.n_trials, self.n_nodes):
+        if U.shape != self._shape:
             raise InputError(
                 f"sim: inputs must have shape (B, N) = ({self.n_trials}, {self.n_nodes}),"
                 f" got {U.shape}"
