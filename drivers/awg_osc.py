@@ -523,7 +523,7 @@ class AwgOscBackend(ReservoirBackend):
                 if inst is not None:
                     inst.close()
 
-    def reset(self) -> None:
+    def reset(self, trials: Any = None) -> None:
         """Start of an episode: only counted (no feedback loop in the experiment)."""
         self._run_episodes += 1
         self._episode_step = 0

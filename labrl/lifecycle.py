@@ -198,6 +198,7 @@ def _finish(
     """
     if not dirs:
         return [Outcome(code, status, message, None)]
+    extra = {"lockstep_trials": len(dirs)} if len(dirs) > 1 else {}
     outcomes = []
     for i, (recipe, d) in enumerate(zip(recipes, dirs, strict=True)):
         t_status, t_code, t_message = status, code, message
@@ -210,7 +211,7 @@ def _finish(
             t_message = message or summaries[i].get("message") or DIVERGED
         summary = None
         try:
-            summary = finish_run(d, recipe, t_status)
+            summary = finish_run(d, recipe, t_status, **extra)
         except Exception as exc:
             if t_code == 0:
                 _, t_code, t_message = _ended_by(exc)

@@ -3,8 +3,6 @@ each trial's summary with its own status, and cleanup errors that never hide the
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 import pytest
 
@@ -191,15 +189,6 @@ def test_one_trial_is_a_group_of_one(tmp_path):
     assert np.array_equal(d2.load_checkpoint(3)[1], d.load_checkpoint(3)[1])
 
 
-LOCKSTEP_READY = "trial_seeds" in inspect.signature(loop.make_backend).parameters and hasattr(
-    loop, "train_trials"
-)
-
-
-@pytest.mark.skipif(
-    not LOCKSTEP_READY,
-    reason="lead: runs once labrl.loop has make_backend(trial_seeds=...) and train_trials (H1)",
-)
 def test_a_lockstep_group_through_train_trials_equals_the_trials_alone(tmp_path):
     recipes = [trial_recipe(s, 3) for s in (0, 1)]
     dirs = []

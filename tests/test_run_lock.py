@@ -212,8 +212,7 @@ def test_a_second_run_on_the_same_instruments_is_refused_and_sends_nothing(emu, 
     recipe = LAB_CONFIGS / "cartpole_awg_osc.yaml"
     sets = emulator_addresses(emu)
     rec = load_recipe(recipe, sets[1::2])
-    if not make_backend(rec).resources():
-        pytest.skip("lead: runs once the awg-osc backend returns its resources (drivers helper)")
+    assert make_backend(rec).resources() == [emu.awg_resource, emu.scope_resource]
     out = tmp_path / "runs"
     before = len(emu.awg.command_log), len(emu.scope.command_log)
     with resource_lock(emu.awg_resource):  # this process owns the AWG

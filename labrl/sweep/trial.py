@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from labrl.lifecycle import Outcome, run_with_cleanup
+from labrl.lifecycle import Outcome, run_group, run_with_cleanup
 from labrl.recipe import Recipe, load_recipe
 from labrl.runs import RunDirectory
 from labrl.sweep.ledger import failed_row, trial_row
@@ -24,8 +24,6 @@ from labrl.sweep.plan import TrialSpec
 
 #: What :func:`prepare_run_dir` found in a trial's directory.
 DONE, RESUME, START = "done", "resume", "start"
-#: Exit codes of a trial by its summary status (docs/design.md, "Command line").
-_CODES = {"completed": 0, "interrupted": 130}
 
 
 def prepare_run_dir(recipe: Recipe, spec: TrialSpec) -> tuple[RunDirectory, str]:
@@ -135,41 +133,18 @@ def _train_group(
 ) -> list[Outcome]:
     """Train the trials ``recipes`` (seeds of one recipe) in lockstep, trial i in ``run_dirs[i]``.
 
-    Every directory holds its trial's recipe.yaml. With ``resume``, a trial whose
-    directory has a saved state continues from it; the others start at episode 0.
-    Returns one :class:`~labrl.lifecycle.Outcome` per trial (summary.json and
-    rewards.png written, the reservoirs closed on every path).
-
-    TODO(lead, at the merge of labrl.loop.train_trials and labrl.lifecycle.run_group):
-    the body becomes::
-
-        def body(backend, dirs, on_episode):
-            return train_trials(recipes, backend, dirs, on_episode=on_episode, resume=resume)
-
-        return run_group(recipes, run_dirs, body)
-
-    Until then :func:`labrl.lockstep.train_many` cannot resume: every trial starts over.
+    One backend for the group, through the run lifecycle
+    (:func:`labrl.lifecycle.run_group`: locks, the backend closed on every
+    path, each trial's summary.json and rewards.png). With ``resume``, a trial
+    whose directory has a saved state continues from it; the others start at
+    episode 0.
     """
-    from labrl.lifecycle import finish_run, sigterm_as_interrupt
-    from labrl.lockstep import train_many
+    from labrl.loop import train_trials
 
-    for rec, rd in zip(recipes, run_dirs, strict=True):
-        _start_afresh(rd, rec)  # train_many appends to what a directory holds
-    message = None
-    try:
-        with sigterm_as_interrupt():
-            summaries = train_many(recipes[0], [r.run.seed for r in recipes], run_dirs)
-        statuses = [s["status"] for s in summaries]
-    except KeyboardInterrupt:
-        statuses, message = ["interrupted"] * len(recipes), "interrupted; the sweep can be resumed"
-    except Exception as exc:  # every trial of the group failed with it
-        statuses, message = ["failed"] * len(recipes), f"{type(exc).__name__}: {exc}"
-    outcomes = []
-    for rec, rd, status in zip(recipes, run_dirs, statuses, strict=True):
-        summary = finish_run(rd, rec, status, lockstep_trials=len(recipes))
-        why = "the readout weights became NaN/inf" if status == "diverged" else message
-        outcomes.append(Outcome(_CODES.get(status, 1), status, why, rd, summary))
-    return outcomes
+    def body(backend: Any, dirs: list[RunDirectory], on_episode: Any) -> list[dict[str, Any]]:
+        return train_trials(recipes, backend, dirs, on_episode=on_episode, resume=resume)
+
+    return run_group(recipes, run_dirs, body)
 
 
 __all__ = ["prepare_run_dir", "run_trial", "run_trials_lockstep"]
