@@ -75,6 +75,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -318,10 +319,22 @@ class AwgOscBackend(ReservoirBackend):
     name: ClassVar[str] = "awg-osc"
     Settings: ClassVar[type[BaseModel]] = AwgOscSettings
     deterministic: ClassVar[bool] = False
+    #: Trials per round trip: up to ``backend.awg_osc.max_trials`` and the instruments' limits.
+    max_trials: ClassVar[int | None] = None
 
-    def __init__(self, recipe: Any, settings: AwgOscSettings, rng: np.random.Generator):
+    def __init__(
+        self,
+        recipe: Any,
+        settings: AwgOscSettings,
+        rng: np.random.Generator | Sequence[np.random.Generator],
+    ):
         super().__init__(recipe, settings, rng)
         s: AwgOscSettings = settings
+        if self.n_trials > s.max_trials:
+            raise InputError(
+                f"awg-osc: {self.n_trials} trials in lockstep exceed backend.awg_osc.max_trials "
+                f"{s.max_trials} (trials per round trip); nothing was sent to the instruments"
+            )
         self.max_vpp = float(recipe.safety.max_awg_vpp)
         theta_s = recipe.reservoir.node_interval_ns * 1e-9
         self.awg_spn = int(round(theta_s * s.awg.sample_rate_hz))
@@ -424,6 +437,7 @@ class AwgOscBackend(ReservoirBackend):
             self._connect_and_configure()
             if self.delay_samples is None:
                 self.delay_samples = self.measure_delay()
+            self.ensure_capacity(self.n_trials)  # B trials per round trip: one waveform for all
         except BaseException:
             self.close()
             raise
@@ -467,6 +481,8 @@ class AwgOscBackend(ReservoirBackend):
         self.read_awg_limits()
         if self.capacity > 1:  # a reconnect: the limits were checked when it was laid out
             self.check_trials(self.capacity)
+        elif self.n_trials > 1:  # the group's B, refused before anything is played
+            self.check_trials(self.n_trials, guard_nodes=0)
         self.configure_awg()
         self.configure_scope()
 
@@ -754,10 +770,11 @@ class AwgOscBackend(ReservoirBackend):
                 if inst is not None:
                     inst.close()
 
-    def reset(self, trials: Any = None) -> None:
-        """Start of an episode: only counted (no feedback loop in the experiment)."""
-        self._run_episodes += 1
-        self._episode_step = 0
+    def reset(self, trials: Sequence[int] | None = None) -> None:
+        """Start of an episode of ``trials``: only counted, for trial 0's traces (no feedback)."""
+        if trials is None or 0 in trials:
+            self._run_episodes += 1
+            self._episode_step = 0
 
     # -- one step ----------------------------------------------------------------
     def encode(self, u: np.ndarray) -> tuple[np.ndarray, int]:
@@ -982,15 +999,19 @@ class AwgOscBackend(ReservoirBackend):
         return delay
 
     # -- records ------------------------------------------------------------------
-    def get_state(self) -> dict[str, Any]:
-        """The RNG and the run's step and episode counts (traces continue their numbering)."""
-        return {**super().get_state(), "steps": self._run_steps, "episodes": self._run_episodes}
+    def get_state(self, trial: int = 0) -> dict[str, Any]:
+        """Trial's RNG; trial 0's also the step and episode counts (traces keep numbering)."""
+        state = super().get_state(trial)
+        if trial == 0:
+            state.update(steps=self._run_steps, episodes=self._run_episodes)
+        return state
 
-    def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what ``get_state`` returned."""
-        super().set_state(state)
-        self._run_steps = int(state.get("steps", 0))
-        self._run_episodes = int(state.get("episodes", 0))
+    def set_state(self, state: dict[str, Any], trial: int = 0) -> None:
+        """Restore what ``get_state`` returned for ``trial``."""
+        super().set_state(state, trial)
+        if trial == 0:
+            self._run_steps = int(state.get("steps", 0))
+            self._run_episodes = int(state.get("episodes", 0))
 
     def _reset_stats(self) -> None:
         self._stats: dict[str, float] = dict.fromkeys(_TIMING_KEYS, 0.0)
