@@ -135,8 +135,10 @@ def test_values_with_commas_inside_brackets_are_one_value():
     assert axis.values == [[-1, -1], [-2, -2]]
 
 
-def test_lockstep_on_instruments_is_refused_before_anything(tmp_path):
+def test_lockstep_beyond_the_instruments_cap_is_refused_before_anything(tmp_path):
     line = refused(
-        tmp_path, str(LAB_CONFIGS / "cartpole_awg_osc.yaml"), "--trials", "2", "--lockstep", "2"
-    )
-    assert "--lockstep: instrument backends run one trial at a time" in line
+        tmp_path,
+        str(LAB_CONFIGS / "cartpole_awg_osc.yaml"),
+        "--trials", "2", "--lockstep", "2", "--set", "backend.awg_osc.max_trials=1",
+    )  # fmt: skip
+    assert "--lockstep 2: above backend.awg_osc.max_trials 1" in line

@@ -141,8 +141,18 @@ def check_run_options(
     if lockstep < 1:
         raise InputError(f"--lockstep {lockstep}: at least 1 trial per group")
     if lockstep > 1:
-        if plan.sequential:
-            raise InputError("--lockstep: instrument backends run one trial at a time")
+        from labrl.backend import get_backend, too_many_trials
+
+        kind = plan.recipe.backend.kind
+        most = get_backend(kind).max_trials
+        if most is not None and lockstep > most:
+            raise InputError(too_many_trials(kind, most, lockstep))
+        # a backend section may cap the trials per instance (awg-osc: per round trip)
+        cap = getattr(plan.recipe.backend_settings(kind), "max_trials", None)
+        if isinstance(cap, int) and lockstep > cap:
+            raise InputError(
+                f"--lockstep {lockstep}: above backend.{kind.replace('-', '_')}.max_trials {cap}"
+            )
         if plan.updates != {"sequential"}:
             raise InputError("--lockstep: needs agent.update=sequential")
     if not (plan.sequential or workers == 0) and importlib.util.find_spec("distributed") is None:
