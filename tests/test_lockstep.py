@@ -251,12 +251,17 @@ def test_a_sigkilled_group_resumes_each_trial(tmp_path):
 
 
 def test_a_backend_of_one_trial_refuses_a_group(tmp_path):
-    recipe = load_recipe(str(LAB_CONFIGS / "cartpole_awg_osc.yaml"))
-    with pytest.raises(InputError, match="--lockstep needs a backend.*awg-osc"):
+    # awg-osc multiplexes up to backend.awg_osc.max_trials trials per round trip
+    recipe = load_recipe(
+        str(LAB_CONFIGS / "cartpole_awg_osc.yaml"), ["backend.awg_osc.max_trials=1"]
+    )
+    with pytest.raises(
+        InputError, match="2 trials in lockstep exceed backend.awg_osc.max_trials 1"
+    ):
         make_backend(recipe, trial_seeds=[0, 1])
     one = make_backend(recipe)  # built, not opened: nothing is sent
     recipes = [trial_recipe(recipe, s) for s in (0, 1)]
-    with pytest.raises(InputError, match="--lockstep needs a backend.*awg-osc"):
+    with pytest.raises(InputError, match="built for 1 trials, got 2 recipes"):
         train_trials(recipes, one, make_dirs(tmp_path, [0, 1]))
 
 

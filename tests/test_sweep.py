@@ -308,9 +308,10 @@ def test_lockstep_trials_equal_trials_run_alone(tmp_path):
     a, b = episodes(tmp_path / "alone"), episodes(tmp_path / "lockstep")
     assert len(a) == 3 and a == b
     assert all((tmp_path / "lockstep" / d / "rewards.png").is_file() for d in b)
-    # lockstep needs a simulated backend
-    awg = plan_sweep(LAB_CONFIGS / "cartpole_awg_osc.yaml", [], tmp_path / "awg", trials=2)
-    with pytest.raises(InputError, match="--lockstep"):
+    # lockstep within what the backend runs at once (awg-osc: backend.awg_osc.max_trials)
+    sets = ["backend.awg_osc.max_trials=1"]
+    awg = plan_sweep(LAB_CONFIGS / "cartpole_awg_osc.yaml", [], tmp_path / "awg", 2, sets=sets)
+    with pytest.raises(InputError, match="--lockstep 2: above backend.awg_osc.max_trials 1"):
         run_sweep(awg, quiet=True, lockstep=2)
     assert not (tmp_path / "awg").exists()
 
