@@ -186,8 +186,15 @@ def test_scope_arm_wait_fetch(emu):
         # quadrature with zero drive: half the peak (0.28 V / 2), within noise
         assert np.mean(v[700:]) == pytest.approx(0.14, abs=0.01)
         assert emu.scope.command_log[-2:] == ["CURVe?", "*ESR?"]
-        # scaling cached: no WFMOutpre query per fetch
-        assert sum(c.startswith("WFMOutpre:") for c in emu.scope.command_log) == n_wfmo
+        # WFMOutpre describes the last acquisition: read once more after the first one
+        # that follows the settings, then cached: no WFMOutpre query per fetch
+        wfmo = sum(c.startswith("WFMOutpre:") for c in emu.scope.command_log)
+        assert wfmo == n_wfmo + 8  # the 8 fields read_preamble queries, once
+        scope.arm(timeout_s=1.0)
+        awg.trigger()
+        scope.wait(1.0)
+        assert scope.fetch_volts().shape == (1000,)
+        assert sum(c.startswith("WFMOutpre:") for c in emu.scope.command_log) == wfmo
         assert emu.scope.missed_triggers == 0
 
 
