@@ -688,13 +688,17 @@ class AwgOscBackend(ReservoirBackend):
         return delay
 
     # -- records ------------------------------------------------------------------
-    def get_state(self) -> dict[str, Any]:
+    def get_state(self, trial: int = 0) -> dict[str, Any]:
         """The RNG and the run's step and episode counts (traces continue their numbering)."""
-        return {**super().get_state(), "steps": self._run_steps, "episodes": self._run_episodes}
+        return {
+            **super().get_state(trial),
+            "steps": self._run_steps,
+            "episodes": self._run_episodes,
+        }
 
-    def set_state(self, state: dict[str, Any]) -> None:
+    def set_state(self, state: dict[str, Any], trial: int = 0) -> None:
         """Restore what ``get_state`` returned."""
-        super().set_state(state)
+        super().set_state(state, trial)
         self._run_steps = int(state.get("steps", 0))
         self._run_episodes = int(state.get("episodes", 0))
 
