@@ -21,7 +21,8 @@ from typing import Any
 import gymnasium as gym
 
 from labrl.encoding import observation_bounds, task_family
-from labrl.recipe import Recipe, check_memory
+from labrl.memory_budget import check_memory
+from labrl.recipe import Recipe
 
 #: Arguments of ``gymnasium.make`` itself (the others go to the task's constructor).
 _MAKE_ARGUMENTS = {"max_episode_steps", "disable_env_checker"}

@@ -21,7 +21,8 @@ from pathlib import Path
 import pytest
 
 from labrl.errors import InputError
-from labrl.recipe import MAX_DEPTH, MAX_RECIPE_BYTES, load_recipe
+from labrl.recipe import load_recipe
+from labrl.recipe_file import MAX_DEPTH, MAX_RECIPE_BYTES
 from labrl.task import check_task
 
 
@@ -167,7 +168,7 @@ def test_refused_in_process_naming_file_and_key(case: Case, tmp_path: Path):
 
 def test_the_issues_memory_figure_against_a_fixed_machine(monkeypatch):
     """agent.memory=10000000 with 600 nodes needs 44.8 GiB: refused on a machine with 16."""
-    import labrl.recipe as recipe_module
+    import labrl.memory_budget as recipe_module
 
     monkeypatch.setattr(recipe_module, "available_memory_bytes", lambda: 16 * 2**30)
     with pytest.raises(InputError) as info:

@@ -140,7 +140,7 @@ def test_aliases_and_merge_keys_within_budget_are_valid(tmp_path):
 
 
 def test_nesting_budget_is_exact(tmp_path):
-    from labrl.recipe import MAX_DEPTH
+    from labrl.recipe_file import MAX_DEPTH
 
     def nested(levels: int) -> Path:  # root, env and kwargs are 3 levels
         inner = "[" * (levels - 3) + "1" + "]" * (levels - 3)
@@ -238,7 +238,7 @@ def test_messages_are_one_line_whatever_the_key(tmp_path):
 def test_files_that_are_not_regular_are_refused_without_blocking(tmp_path, monkeypatch):
     import os
 
-    import labrl.recipe as recipe_module
+    import labrl.recipe_file as recipe_module
 
     fifo = tmp_path / "pipe.yaml"
     os.mkfifo(fifo)
@@ -256,7 +256,7 @@ def test_files_that_are_not_regular_are_refused_without_blocking(tmp_path, monke
 
 
 def test_oversized_and_undecodable_files(tmp_path):
-    from labrl.recipe import MAX_RECIPE_BYTES
+    from labrl.recipe_file import MAX_RECIPE_BYTES
 
     p = tmp_path / "big.yaml"
     p.write_text("#" * MAX_RECIPE_BYTES + "\n")
@@ -268,8 +268,8 @@ def test_oversized_and_undecodable_files(tmp_path):
 
 
 def test_memory_estimate_is_the_replay_banks_size(monkeypatch):
-    import labrl.recipe as recipe_module
-    from labrl.recipe import check_memory, memory_estimate_bytes
+    import labrl.memory_budget as recipe_module
+    from labrl.memory_budget import check_memory, memory_estimate_bytes
     from labrl.replay import ReplayBank
 
     r = load_recipe(None, ["agent.memory=300", "agent.batch=32", "reservoir.nodes=7"])
@@ -287,7 +287,7 @@ def test_memory_estimate_is_the_replay_banks_size(monkeypatch):
 
 
 def test_available_memory_is_known_on_linux():
-    from labrl.recipe import available_memory_bytes
+    from labrl.memory_budget import available_memory_bytes
 
     have = available_memory_bytes()
     assert have is not None and have > 0

@@ -9,8 +9,9 @@ from typer.testing import CliRunner
 
 from labrl.cli import app
 from labrl.errors import InputError
+from labrl.memory_budget import available_memory_bytes
 from labrl.recipe import load_recipe
-from labrl.sweep import MAX_TRIALS, available_memory, parse_grid, plan_sweep, run_sweep
+from labrl.sweep import MAX_TRIALS, parse_grid, plan_sweep, run_sweep
 from labrl.sweep import checks as sweep_checks
 from labrl.sweep.grid import split_values
 from labrl.sweep.plan import recipe_sha
@@ -78,7 +79,7 @@ def test_memory_of_one_trial_over_the_machine_is_refused(tmp_path):
 
 
 def test_a_lockstep_group_over_the_machine_is_refused_though_one_trial_fits(tmp_path):
-    have = available_memory()
+    have = available_memory_bytes()
     assert have is not None
     # each trial about 0.4 of what is free now: one fits, a group of 3 does not
     nodes = max(600, math.ceil(0.4 * have / (2 * 4 * 10_000_000)))
@@ -92,7 +93,7 @@ def test_a_lockstep_group_over_the_machine_is_refused_though_one_trial_fits(tmp_
 def test_memory_counts_the_trials_that_run_at_once(tmp_path, monkeypatch):
     plan = plan_sweep(None, ["reservoir.input_bias=0.8,0.9"], tmp_path / "s", trials=4)
     assert plan.trial_bytes >= 4000 * 2 * 600 * 4  # the paper's replay memory, float32 nodes
-    monkeypatch.setattr(sweep_checks, "available_memory", lambda: int(2.5 * plan.trial_bytes))
+    monkeypatch.setattr(sweep_checks, "available_memory_bytes", lambda: int(2.5 * plan.trial_bytes))
     sweep_checks.check_memory(plan, lockstep=1, workers=0, scheduler=None)  # 1 at once
     sweep_checks.check_memory(plan, lockstep=2, workers=0, scheduler=None)  # 2 at once
     sweep_checks.check_memory(plan, lockstep=1, workers=2, scheduler=None)  # 2 at once

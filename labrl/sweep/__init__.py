@@ -31,7 +31,7 @@ Exit codes: 0 every trial completed, 1 some failed, 2 bad input (nothing
 ran), 130 interrupted (the sweep can be resumed).
 """
 
-from labrl.sweep.checks import available_memory, trial_bytes
+from labrl.sweep.checks import trial_bytes
 from labrl.sweep.executors import WORKER_QUIET, worker_threads_env
 from labrl.sweep.grid import MAX_TRIALS, Axis, expand, expand_range, parse_grid, parse_seeds
 from labrl.sweep.ledger import FIGURE_FILE, SWEEP_FILE, TRIALS_FILE, load_sweep
@@ -48,7 +48,6 @@ __all__ = [
     "Axis",
     "SweepPlan",
     "TrialSpec",
-    "available_memory",
     "expand",
     "expand_range",
     "load_sweep",

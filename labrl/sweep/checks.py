@@ -1,4 +1,4 @@
-"""Checks that refuse a sweep before anything is written: its tasks, options and memory.
+"""Checks that refuse a sweep before anything is written: its options and memory.
 
 Each raises :class:`~labrl.errors.InputError` with one line naming the option
 or key and, for memory, how much is needed against how much the machine has.
@@ -11,7 +11,8 @@ import math
 import os
 from typing import TYPE_CHECKING
 
-from labrl.errors import Error, InputError
+from labrl.errors import InputError
+from labrl.memory_budget import available_memory_bytes, memory_estimate_bytes
 from labrl.recipe import Recipe
 
 if TYPE_CHECKING:
@@ -20,68 +21,18 @@ if TYPE_CHECKING:
 GIB = 2**30
 
 
-def check_task(recipe: Recipe) -> None:
-    """Build the recipe's task, reset it once, check its observation bounds (Eq. (1)), close it.
-
-    Raises:
-        InputError: the task id, its kwargs or ``env.obs_low``/``obs_high`` are refused.
-    """
-    from labrl.encoding import observation_bounds
-    from labrl.task import make_env
-
-    env = None
-    try:
-        env = make_env(recipe)
-        env.reset(seed=0)  # what a task's renderer or wrappers refuse shows here, not in a trial
-        space = env.observation_space
-        observation_bounds(
-            recipe.env.id, space.low, space.high, recipe.env.obs_low, recipe.env.obs_high
-        )
-    except Error:
-        raise
-    except Exception as exc:  # the task's own check of its arguments
-        raise InputError(
-            f"env: {recipe.env.id} with env.kwargs {recipe.env.kwargs} cannot be made: "
-            f"{type(exc).__name__}: {exc}"
-        ) from None
-    finally:
-        if env is not None:
-            env.close()
-
-
 def trial_bytes(recipe: Recipe) -> int:
     """Memory estimate of one trial, bytes.
 
-    The replay memory, ``agent.memory`` transitions of 2 node vectors of
-    ``reservoir.nodes`` float32 values, plus the reservoir: its delay history
-    and noise of ``nodes x samples_per_node`` float64 values (4 such arrays;
-    ``samples_per_node`` is 1 for a backend without it) and its input and
-    output vectors.
+    The replay memory (:func:`labrl.memory_budget.memory_estimate_bytes`),
+    plus the reservoir: its delay history and noise of ``nodes x
+    samples_per_node`` float64 values (4 such arrays; ``samples_per_node`` is
+    1 for a backend without it) and its input and output vectors.
     """
     nodes = recipe.reservoir.nodes
-    replay = recipe.agent.memory * 2 * nodes * 4
     samples = getattr(recipe.backend_settings(), "samples_per_node", 1)
     reservoir = nodes * 8 * (4 * samples + 2)
-    return replay + reservoir
-
-
-def available_memory() -> int | None:
-    """Memory this machine can give without swapping, bytes (None if unknown).
-
-    Linux's ``MemAvailable`` (free memory plus the page cache it can drop), else
-    ``os.sysconf`` free pages x page size.
-    """
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+    return memory_estimate_bytes(recipe) + reservoir
 
 
 def _gib(n: float) -> str:
@@ -99,7 +50,7 @@ def check_memory(
     run elsewhere and are not checked.
 
     Raises:
-        InputError: the estimate exceeds :func:`available_memory`.
+        InputError: the estimate exceeds :func:`labrl.memory_budget.available_memory_bytes`.
     """
     if scheduler is not None:
         return
@@ -109,7 +60,7 @@ def check_memory(
     sequential = plan.sequential or workers == 0
     at_once = 1 if sequential else min(workers or os.cpu_count() or 1, n_tasks)
     need = at_once * group * plan.trial_bytes
-    have = available_memory()
+    have = available_memory_bytes()
     if have is None or need <= have:
         return
     per_trial = "agent.memory x 2 node vectors x reservoir.nodes x 4 bytes, plus the reservoir"
@@ -153,4 +104,4 @@ def check_run_options(
     check_memory(plan, lockstep, workers, scheduler)
 
 
-__all__ = ["available_memory", "check_memory", "check_run_options", "check_task", "trial_bytes"]
+__all__ = ["check_memory", "check_run_options", "trial_bytes"]

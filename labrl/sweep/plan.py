@@ -20,7 +20,7 @@ import yaml
 
 from labrl.errors import InputError, RecipeError
 from labrl.recipe import Recipe, load_recipe
-from labrl.sweep.checks import check_task, trial_bytes
+from labrl.sweep.checks import trial_bytes
 from labrl.sweep.grid import (
     Axis,
     axis_length,
@@ -31,6 +31,7 @@ from labrl.sweep.grid import (
     parse_seeds,
 )
 from labrl.sweep.ledger import LEAD_COLUMNS, TAIL_COLUMNS
+from labrl.task import check_task
 
 #: Seeds per grid point without ``--trials`` or ``--seeds`` (the paper's trial count).
 DEFAULT_TRIALS = 10
@@ -199,7 +200,7 @@ def plan_sweep(
 
     Every grid point's recipe is loaded with ``load_recipe(recipe, overrides)``,
     so a bad key or value raises the recipe's own error naming the key; every
-    distinct task is built once (:func:`labrl.sweep.checks.check_task`). The
+    distinct task is built once (:func:`labrl.task.check_task`). The
     size (points x seeds) is checked before the grid is expanded.
 
     Raises:
