@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-import pickle
 
 import numpy as np
 import pytest
 from numba import njit
 
+from labrl import state_file
 from labrl.backend import get_backend
 from labrl.errors import InputError, RecipeError
 from labrl.recipe import load_recipe, validate_recipe
@@ -322,7 +322,7 @@ def test_state_round_trip_continues_bit_for_bit():
     a = make(seed=4, noise_strength=1e-6, delay_ns=239.63)
     inputs = masked_inputs(8)
     run(a, inputs[:3])
-    state = pickle.loads(pickle.dumps(a.get_state()))
+    state = state_file.decode(*state_file.encode(a.get_state()))
     cont = run(a, inputs[3:])
 
     b = make(seed=99, noise_strength=1e-6, delay_ns=239.63)
@@ -337,7 +337,7 @@ def test_a_trials_state_moves_between_a_group_and_a_single_backend():
     group = make_group([5, 6, 7], **noisy)
     for k in range(4):
         group.respond_batch(inputs[k : k + 3])
-    state = pickle.loads(pickle.dumps(group.get_state(1)))
+    state = state_file.decode(*state_file.encode(group.get_state(1)))
     cont = np.stack([group.respond_batch(inputs[k : k + 3]) for k in range(4, 6)])[:, 1]
 
     alone = make(seed=0, **noisy)

@@ -230,10 +230,19 @@ def test_no_matplotlib_backend_switch_at_import():
     assert not found, "\n".join(found)
 
 
+#: Tests that write hostile pickled files on purpose, to show they are refused unopened;
+#: they may pass allow_pickle=True to numpy's writers, never import pickle.
+WRITES_HOSTILE_FILES = {"tests/test_state_format.py"}
+
+
 def test_nothing_pickles():
     found = [
         f"{where(path, line)}: {what}"
         for path in project_files()
         for line, what in pickle_uses(parsed(path))
+        if not (
+            what == "allow_pickle not False"
+            and path.relative_to(ROOT).as_posix() in WRITES_HOSTILE_FILES
+        )
     ]
     assert not found, "\n".join(found)
