@@ -96,14 +96,15 @@ def test_configure_step_shutdown_sequence(emu):
     backend.open()
     awg_log = list(emu.awg.command_log)
     n = backend.layout.length
-    assert awg_log[:20] == [
+    assert awg_log[:21] == [
         "*IDN?",
         "*CLS",
+        "WLISt:WAVeform:LMINimum?",
+        "WLISt:WAVeform:LMAXimum?",
+        "WLISt:WAVeform:GRANularity?",
         "OUTPut1:STATe OFF",
         "AWGControl:STOP",
         "CLOCk:SRATe 25000000000",
-        "WLISt:WAVeform:LMINimum?",
-        "WLISt:WAVeform:GRANularity?",
         "WLISt:LIST?",
         f'WLISt:WAVeform:NEW "labrl_u",{n}',
         f'WLISt:WAVeform:DATA "labrl_u",0,{n},#<{n} float32>',
@@ -364,7 +365,15 @@ def test_bench_figures_against_the_in_process_emulator(monkeypatch):
         "awg_osc.trigger_capture_ms",
         "awg_osc.fetch_ms",
         "awg_osc.extract_ms",
+        "awg_osc.per_trial_ms.B1",
+        "awg_osc.per_trial_ms.B16",
+        "awg_osc.per_trial_ms.B64",
+        "awg_osc.per_trial_ratio.B16",
+        "awg_osc.per_trial_ratio.B64",
     }
+    # many trials per round trip cost less per trial than one
+    assert figs["awg_osc.per_trial_ratio.B64"]["median"] < 1
+    assert figs["awg_osc.per_trial_ms.B64"]["unit"] == "ms"
     step, driver = figs["awg_osc.step_ms"], figs["awg_osc.driver_ms"]
     assert step["unit"] == "ms" and 0 < driver["median"] < step["median"]
     assert step["min"] <= step["median"] <= step["max"]

@@ -14,6 +14,14 @@ triggers on its edge source; the CH1 signal reaches the scope
 jitter of ``trigger_jitter_ps`` rms (the record's time base moves with it).
 Between plays the analog output rests at its offset voltage and the markers
 are low, so a marker that is high at sample 0 gives a rising edge at t = 0.
+
+Wiring faults (:class:`~.faults.BenchFaults`): ``no_trigger`` leaves marker 1
+unconnected (CH2 sees 0 V), ``swapped_channels`` puts the detector on CH2 and
+the marker on CH1.
+
+Noise: :meth:`OpticalBench.reseed` restarts the generator from the seed (the
+scope calls it when a session opens with no other open, so two runs against
+one emulator draw the same noise).
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_backend.optics import OpticalChain, zoh_lowpass_at
+from sim_backend.optics import OpticalChain, first_order_lowpass, zoh_lowpass_at
 
 
 @dataclass(frozen=True)
@@ -55,15 +63,32 @@ class OpticalBench:
         marker_high_v: float = 1.0,
         scope_noise_v: float = 0.5e-3,
         seed: int | None = 0,
+        marker_wired: bool = True,
+        swapped_channels: bool = False,
     ):
         self.chain = chain
         self.cable_delay_s = cable_delay_ns * 1e-9
         self.trigger_jitter_s = trigger_jitter_ps * 1e-12
         self.marker_high_v = marker_high_v
         self.scope_noise_v = scope_noise_v
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+        self.marker_wired = marker_wired
+        self.swapped_channels = swapped_channels
         self.scope = None  # set by the emulator; must have on_play(play) / on_continuous()
         self.continuous: Play | None = None
+
+    def reseed(self) -> None:
+        """Restart the noise and jitter generator from the seed (fresh entropy if None)."""
+        self.rng = np.random.default_rng(self.seed)
+
+    def _source(self, channel: int) -> int:
+        """What reaches scope input ``channel``: 1 the detector, 2 marker 1, 0 nothing."""
+        if self.swapped_channels and channel in (1, 2):
+            channel = 3 - channel
+        if channel == 2 and not self.marker_wired:
+            return 0
+        return channel if channel in (1, 2) else 0
 
     # -- events from the AWG -------------------------------------------------
     def play(self, play: Play) -> None:
@@ -91,6 +116,54 @@ class OpticalBench:
             periodic=play.periodic,
         )
 
+    def detector_volts_uniform(self, play: Play, t0_s: float, dt_s: float, n: int) -> np.ndarray:
+        """:meth:`detector_volts` at ``t0_s + k dt_s``, k < n: the same values, computed faster.
+
+        When the AWG's sample period is a whole number R of ``dt_s`` (2 for
+        25 GS/s into 50 GS/s), every R-th scope sample has the same offset
+        within its AWG sample, so each of the R phases is one slice of the
+        filter's states times one exponential (no per-sample index or exp).
+        Otherwise, or for a periodic play, it is :meth:`detector_volts`.
+        """
+        step = 1.0 / play.sample_rate_hz
+        ratio = step / dt_s
+        r = int(round(ratio))
+        if play.periodic or r < 1 or abs(ratio - r) > 1e-9:
+            return self.detector_volts(play, t0_s + np.arange(n) * dt_s)
+        levels = self.chain.detector_levels(play.volts)
+        idle = float(self.chain.detector_levels(np.asarray(play.idle_volts)))
+        bw = self.chain.detector_bandwidth_hz
+        tau = 1.0 / (2 * np.pi * bw)
+        ends = first_order_lowpass(levels, step, bw, initial=idle)
+        starts = np.concatenate([[idle], ends[:-1]])
+        n_awg = levels.shape[0]
+        out = np.full(n, idle)
+        for phase in range(min(r, n)):
+            view = out[phase::r]
+            m = view.shape[0]
+            t_first = t0_s + phase * dt_s
+            u0 = t_first / step
+            k0 = int(np.floor(u0))
+            decay = float(np.exp(-((u0 - k0) * step) / tau))
+            lo, hi = max(0, -k0), min(m, n_awg - k0)  # view indices inside the play
+            if hi > lo:
+                ks = slice(k0 + lo, k0 + hi)
+                view[lo:hi] = levels[ks] + (starts[ks] - levels[ks]) * decay
+            if hi < m:  # after the play: the output relaxes to idle
+                first_after = max(hi, lo, 0)
+                t_after = t_first + np.arange(first_after, m) * step - n_awg * step
+                view[first_after:] = idle + (ends[-1] - idle) * np.exp(-t_after / tau)
+        return out
+
+    def channel_volts_uniform(
+        self, play: Play, channel: int, t0_s: float, dt_s: float, n: int
+    ) -> np.ndarray:
+        """:meth:`channel_volts` at ``t0_s + k dt_s``, k < n (the scope's sample instants)."""
+        source = self._source(channel)
+        if source == 1:
+            return self.detector_volts_uniform(play, t0_s - self.cable_delay_s, dt_s, n)
+        return self.channel_volts(play, channel, t0_s + np.arange(n) * dt_s)
+
     def marker_volts(self, play: Play, times_s: np.ndarray) -> np.ndarray:
         """Marker 1 output at ``times_s``, V (ideal edges)."""
         n = play.marker1.shape[0]
@@ -105,6 +178,7 @@ class OpticalBench:
 
     def channel_volts(self, play: Play, channel: int, times_s: np.ndarray) -> np.ndarray:
         """Noise-free signal at scope input ``channel`` (1-4) at scope times ``times_s``, V."""
+        channel = self._source(channel)
         if channel == 1:
             return self.detector_volts(play, times_s - self.cable_delay_s)
         if channel == 2:
@@ -114,7 +188,7 @@ class OpticalBench:
     def noise_volts(self, channel: int) -> float:
         """Rms noise at a scope input: the detector's plus the scope's own, V."""
         own = self.scope_noise_v
-        if channel == 1:
+        if self._source(channel) == 1:
             return float(np.hypot(self.chain.noise_v, own))
         return own
 
@@ -125,6 +199,7 @@ class OpticalBench:
         carry signals; the others never trigger.
         """
         dt = 1.0 / play.sample_rate_hz
+        channel = self._source(channel)
         if channel == 2:
             m = play.marker1.astype(bool)
             if not 0.0 < level_v < self.marker_high_v:
