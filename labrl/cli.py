@@ -13,7 +13,6 @@ from __future__ import annotations
 import functools
 import json
 import sys
-import time
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -21,12 +20,12 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.text import Text
 
 from labrl.backend import ReservoirBackend
 from labrl.errors import Error, InputError
 from labrl.lifecycle import Outcome, finish_run, run_with_cleanup
+from labrl.progress import EpisodeProgress
 from labrl.recipe import Recipe, load_recipe
 from labrl.runs import RunDirectory
 
@@ -104,48 +103,6 @@ def global_options(
         raise fail(exc) from None
 
 
-# -- progress -------------------------------------------------------------------
-class EpisodeProgress:
-    """Rich progress bar: episode, return, 100-episode average, epsilon, steps/s."""
-
-    def __init__(self, total: int, done: int, quiet: bool):
-        self.quiet = quiet
-        self.returns: list[float] = []
-        self.t0 = time.perf_counter()
-        self.steps0: int | None = None
-        self.progress = Progress(
-            TextColumn("[bold]episode"),
-            MofNCompleteColumn(),
-            BarColumn(bar_width=12),
-            TextColumn("{task.fields[stats]}"),
-            TimeElapsedColumn(),
-            console=err_console,
-            disable=quiet,
-            transient=False,
-        )
-        self.task = self.progress.add_task("train", total=total, completed=done, stats="")
-
-    def __enter__(self) -> EpisodeProgress:
-        self.progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.progress.__exit__(*exc)
-
-    def __call__(self, row: dict[str, Any]) -> None:
-        from labrl.loop import ma100_last
-
-        self.returns.append(float(row["return"]))
-        if self.steps0 is None:
-            self.steps0 = int(row["total_steps"]) - int(row["steps"])
-        rate = (int(row["total_steps"]) - self.steps0) / max(time.perf_counter() - self.t0, 1e-9)
-        stats = (
-            f"return {float(row['return']):6.1f} avg100 {ma100_last(self.returns):6.1f} "
-            f"eps {float(row['epsilon']):.3f} {rate:,.0f} steps/s"
-        )
-        self.progress.update(self.task, completed=int(row["episode"]), stats=stats)
-
-
 # -- reporting a run -----------------------------------------------------------
 def execute(
     recipe: Recipe,
@@ -158,7 +115,7 @@ def execute(
 ) -> int:
     """:func:`labrl.lifecycle.run_with_cleanup` with a progress display, then report the
     message (one line on stderr) and the summary; returns the exit code."""
-    progress = EpisodeProgress(total or recipe.run.episodes, done, quiet)
+    progress = EpisodeProgress(total or recipe.run.episodes, done, quiet, err_console)
     outcome = run_with_cleanup(recipe, out, body, progress=progress, **kw)
     report(outcome, quiet)
     return outcome.code
