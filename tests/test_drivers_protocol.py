@@ -186,7 +186,13 @@ def test_scope_arm_wait_fetch(emu):
         # quadrature with zero drive: half the peak (0.28 V / 2), within noise
         assert np.mean(v[700:]) == pytest.approx(0.14, abs=0.01)
         assert emu.scope.command_log[-2:] == ["CURVe?", "*ESR?"]
-        # scaling cached: no WFMOutpre query per fetch
+        # scaling cached: WFMOutpre is read again once after the settings changed (it
+        # describes the last acquisition), then not per fetch
+        n_wfmo = sum(c.startswith("WFMOutpre:") for c in emu.scope.command_log)
+        scope.arm(timeout_s=1.0)
+        awg.trigger()
+        scope.wait(1.0)
+        assert scope.fetch_volts().shape == (1000,)
         assert sum(c.startswith("WFMOutpre:") for c in emu.scope.command_log) == n_wfmo
         assert emu.scope.missed_triggers == 0
 

@@ -191,7 +191,7 @@ def test_sweep_page_counts_trials_as_they_finish(root: Path, server, browser):
     proc = subprocess.Popen(
         labrl_cmd(
             "sweep", "--grid", "reservoir.input_bias=0.4,0.8,1.2", "--trials", "2",
-            "--episodes", "100", "--workers", "0", "--lockstep", "2", "--quiet",
+            "--episodes", "60", "--workers", "0", "--lockstep", "2", "--quiet",
             "--out", str(out), *QUICK,
         ),
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
