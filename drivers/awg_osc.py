@@ -646,6 +646,7 @@ class AwgOscBackend(ReservoirBackend):
             window,
             self.peak_volts,
             s.settle_noise_fraction,
+            resolution_v=self.scope.preamble.ymult / 2,
         )
         if result is None:
             raise InstrumentError(

@@ -277,6 +277,7 @@ def analyse_steps(
     full_scale_v: float,
     noise_fraction: float,
     plateau_nodes: int = 4,
+    resolution_v: float = 0.0,
 ) -> tuple[int, float, float] | None:
     """Settling of a square wave's edges: (settle samples, node noise V, step V), or None.
 
@@ -288,8 +289,9 @@ def analyse_steps(
     0 when settled) and averaged over edges and captures; it is settled
     (:func:`settle_time`) where it stays within ``noise_fraction`` x noise /
     ``full_scale_v``, so that a full-scale step leaks less than that much
-    noise. None when no step is seen or it does not settle before the
-    plateau.
+    noise (but no finer than ``resolution_v``, half the ADC's step: without
+    noise the quantisation is the limit). None when no step is seen or it
+    does not settle before the plateau.
     """
     r = np.asarray(records, dtype=np.float64)
     n_rec, length = r.shape
@@ -312,7 +314,7 @@ def analyse_steps(
         return None
     after = blocks.mean(axis=0)[1:]  # (levels - 1, half): the response after each edge
     e = ((after - plateau[1:, None]) / steps[:, None]).mean(axis=0)
-    tolerance = noise_fraction * noise_v / full_scale_v
+    tolerance = max(noise_fraction * noise_v, resolution_v) / full_scale_v
     settled = settle_time(e[: half - plateau_nodes * spn], 0.0, tolerance, window)
     if settled is None:
         return None

@@ -156,3 +156,26 @@ def test_a_killed_group_resumes_and_a_second_owner_is_refused(tmp_path):
     for d, b in zip(dirs, before, strict=True):
         eps = episodes_of(d)
         assert eps == list(range(1, 41)) and eps[: len(b)] == b
+
+
+def test_without_noise_the_group_gives_each_trial_its_episodes_alone(tmp_path):
+    from sim_backend.optics import OpticalChain
+
+    def quiet() -> EmulatorConfig:  # no detector or scope noise, no jitter: deterministic
+        return EmulatorConfig(
+            seed=0, chain=OpticalChain(noise_v=0.0), scope_noise_v=0.0, trigger_jitter_ps=0.0
+        )
+
+    def steps(out: Path, seed: int) -> list[str]:
+        with open(out / "trials" / f"base-seed{seed}" / "episodes.csv", newline="") as f:
+            return [(r["return"], r["steps"]) for r in csv.DictReader(f)]
+
+    with running_emulator(quiet()) as emu:
+        group = sweep_args(emu, tmp_path / "group", trials=3, episodes=8)
+        assert CliRunner().invoke(app, group).exit_code == 0
+    with running_emulator(quiet()) as emu:
+        alone = sweep_args(emu, tmp_path / "alone", trials=3, episodes=8)
+        alone[alone.index("--lockstep") + 1] = "1"
+        assert CliRunner().invoke(app, alone).exit_code == 0
+    for seed in range(3):  # segments 1 and 2 too: the guard leaves nothing of the others
+        assert steps(tmp_path / "group", seed) == steps(tmp_path / "alone", seed)
