@@ -23,7 +23,6 @@ comparing the node states with cos^2 of the intended phase.
 from __future__ import annotations
 
 import datetime as dt
-import functools
 import logging
 import math
 from collections.abc import Callable
@@ -38,7 +37,8 @@ from drivers.awg_osc import AwgOscBackend
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.calibration_figure import plot_calibration
 from drivers.waveform import find_preamble
-from labrl.errors import Error, InstrumentError
+from labrl.cli_output import reports_errors
+from labrl.errors import InstrumentError
 
 log = logging.getLogger(__name__)
 
@@ -197,26 +197,11 @@ def run_calibration(
     return cal
 
 
-def _reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except Error as exc:
-            typer.echo(f"labrl: error: {exc}", err=True)
-            raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            typer.echo("labrl: interrupted", err=True)
-            raise typer.Exit(130) from None
-
-    return wrapper
-
-
 def register(app: typer.Typer) -> None:
     """Add ``labrl calibrate`` to the command line (entry point ``labrl.commands``)."""
 
     @app.command("calibrate")
-    @_reports_errors
+    @reports_errors
     def calibrate(
         recipe: Annotated[Path, typer.Argument(help="recipe YAML with backend.awg_osc")],
         set_: Annotated[

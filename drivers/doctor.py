@@ -28,7 +28,6 @@ otherwise, 2 for a bad recipe.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ import typer
 
 from drivers.awg_osc import AwgOscBackend
 from drivers.waveform import find_preamble
+from labrl.cli_output import reports_errors
 from labrl.errors import Error, InputError, InstrumentError
 
 #: Changing one trial's input may move another's nodes by at most this many noise rms.
@@ -355,26 +355,11 @@ class Doctor:
         self.add("AWG output off", True, "OUTPut1:STATe? and OUTPut2:STATe? read back 0")
 
 
-def _reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except Error as exc:
-            typer.echo(f"labrl: error: {exc}", err=True)
-            raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            typer.echo("labrl: interrupted", err=True)
-            raise typer.Exit(130) from None
-
-    return wrapper
-
-
 def register(app: typer.Typer) -> None:
     """Add ``labrl doctor`` to the command line (entry point ``labrl.commands``)."""
 
     @app.command("doctor")
-    @_reports_errors
+    @reports_errors
     def doctor(
         recipe: Annotated[Path, typer.Argument(help="recipe YAML with backend.awg_osc")],
         set_: Annotated[

@@ -10,19 +10,17 @@ entry-point group ``labrl.commands``: each entry is ``register(app: typer.Typer)
 
 from __future__ import annotations
 
-import functools
 import json
 import sys
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.text import Text
 
 from labrl.backend import ReservoirBackend
+from labrl.cli_output import console, err_console, fail, reports_errors, say
 from labrl.errors import Error, InputError
 from labrl.lifecycle import Outcome, finish_run, run_with_cleanup
 from labrl.progress import EpisodeProgress
@@ -37,40 +35,6 @@ app = typer.Typer(
     help="Online reinforcement learning on a photonic reservoir computer.",
     pretty_exceptions_enable=False,
 )
-err_console = Console(stderr=True)
-console = Console()
-
-F = TypeVar("F", bound=Callable[..., Any])
-
-
-def say(console: Console, text: str, prefix: str = "") -> None:
-    """Print ``prefix`` (bold red) and ``text`` as one plain line: no markup, no emoji codes,
-    so ``pip install 'labrl[sweep]'`` keeps its ``[sweep]``."""
-    line = Text(prefix, style="bold red") if prefix else Text()
-    line.append(" ".join(str(text).splitlines()))
-    console.print(line, highlight=False, soft_wrap=True)
-
-
-def fail(exc: Error) -> typer.Exit:
-    """Print ``exc`` as one line on stderr and return the Exit to raise."""
-    say(err_console, str(exc), "labrl: error: ")
-    return typer.Exit(exc.exit_code)
-
-
-def reports_errors(fn: F) -> F:
-    """Turn labrl errors into a one-line message and their exit code; Ctrl-C into 130."""
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except Error as exc:
-            raise fail(exc) from None
-        except KeyboardInterrupt:
-            say(err_console, "interrupted", "labrl: ")
-            raise typer.Exit(130) from None
-
-    return wrapper  # type: ignore[return-value]
 
 
 # -- global options --------------------------------------------------------------

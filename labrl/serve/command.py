@@ -13,10 +13,11 @@ from typing import Annotated
 
 import typer
 
+from labrl.cli_output import reports_errors
+
 
 def register(app: typer.Typer) -> None:
     """Add ``serve`` to ``app``."""
-    from labrl.cli import reports_errors
 
     @app.command("serve")
     @reports_errors

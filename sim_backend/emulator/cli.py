@@ -8,16 +8,14 @@ machine, a port in use) end with one line on stderr and exit code 2.
 from __future__ import annotations
 
 import errno
-import functools
 import ipaddress
 import signal
 import threading
-from collections.abc import Callable
-from typing import Any
 
 import typer
 
-from labrl.errors import Error, InputError
+from labrl.cli_output import reports_errors
+from labrl.errors import InputError
 
 from .faults import (
     BENCH_FAULT_KINDS,
@@ -75,18 +73,6 @@ def recipe_snippet(awg_resource: str, scope_resource: str) -> str:
     )
 
 
-def _reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except Error as exc:
-            typer.echo(f"labrl: error: {exc}", err=True)
-            raise typer.Exit(exc.exit_code) from None
-
-    return wrapper
-
-
 _FAULT_HELP = (
     "Inject a fault, INSTRUMENT.KIND=ARGS with INSTRUMENT awg or scope (repeatable; messages "
     "are counted per instrument from the start): "
@@ -101,7 +87,7 @@ def register(app: typer.Typer) -> None:
     """Add the ``emulate`` command to ``app``."""
 
     @app.command()
-    @_reports_errors
+    @reports_errors
     def emulate(
         host: str = typer.Option(
             "127.0.0.1",
