@@ -27,22 +27,18 @@ import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-import typer
 from scipy.optimize import curve_fit
 
 from drivers.awg_osc import AwgOscBackend
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.calibration_figure import plot_calibration
 from drivers.waveform import find_preamble
-from labrl.cli_output import reports_errors
 from labrl.errors import InstrumentError
 
 log = logging.getLogger(__name__)
-
-DEFAULT_OUT = "awg_osc_calibration.json"
 
 
 def _transfer_model(s: np.ndarray, dark: float, peak: float, k: float, phi: float) -> np.ndarray:
@@ -195,32 +191,3 @@ def run_calibration(
         echo(msg)
     echo(f"wrote {out} and {figure}")
     return cal
-
-
-def register(app: typer.Typer) -> None:
-    """Add ``labrl calibrate`` to the command line (entry point ``labrl.commands``)."""
-
-    @app.command("calibrate")
-    @reports_errors
-    def calibrate(
-        recipe: Annotated[Path, typer.Argument(help="recipe YAML with backend.awg_osc")],
-        set_: Annotated[
-            list[str] | None, typer.Option("--set", help="override one recipe key")
-        ] = None,
-        out: Annotated[
-            Path | None,
-            typer.Option(help=f"calibration file (default: calibration_file or {DEFAULT_OUT})"),
-        ] = None,
-        levels: Annotated[int, typer.Option(min=5, max=200, help="staircase levels")] = 25,
-        repeats: Annotated[int, typer.Option(min=1, max=1000, help="captures averaged")] = 8,
-        bias_tolerance: Annotated[
-            float, typer.Option(min=0.0, help="warn beyond this bias drift, rad")
-        ] = 0.1,
-    ) -> None:
-        """Measure the AWG-to-scope delay and the MZM transfer (V_pi, bias); write the file."""
-        from labrl.recipe import load_recipe
-
-        rec = load_recipe(recipe, list(set_ or []))
-        settings = rec.backend_settings("awg-osc")
-        path = out or Path(settings.calibration_file or DEFAULT_OUT)
-        run_calibration(rec, path, levels, repeats, bias_tolerance, echo=typer.echo)

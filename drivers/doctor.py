@@ -31,16 +31,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-import typer
 
 from drivers.awg_osc import AwgOscBackend
 from drivers.waveform import find_preamble
-from labrl.cli_output import reports_errors
-from labrl.errors import Error, InputError, InstrumentError
+from labrl.errors import Error, InstrumentError
 
 #: Changing one trial's input may move another's nodes by at most this many noise rms.
 INDEPENDENCE_NOISE = 1.0
@@ -353,33 +350,3 @@ class Doctor:
             )
             return
         self.add("AWG output off", True, "OUTPut1:STATe? and OUTPut2:STATe? read back 0")
-
-
-def register(app: typer.Typer) -> None:
-    """Add ``labrl doctor`` to the command line (entry point ``labrl.commands``)."""
-
-    @app.command("doctor")
-    @reports_errors
-    def doctor(
-        recipe: Annotated[Path, typer.Argument(help="recipe YAML with backend.awg_osc")],
-        set_: Annotated[
-            list[str] | None, typer.Option("--set", help="override one recipe key")
-        ] = None,
-    ) -> None:
-        """Check a new bench: identity, limits, wiring, fresh waveform, segments, timing."""
-        from labrl.recipe import load_recipe
-
-        rec = load_recipe(recipe, list(set_ or []))
-        if rec.backend.kind != "awg-osc":
-            raise InputError(
-                f"{recipe}: backend.kind is {rec.backend.kind!r}; labrl doctor checks an awg-osc "
-                "bench (set backend.kind=awg-osc and its instruments' resources)"
-            )
-        checks = Doctor(rec, echo=typer.echo).run()
-        failed = [c.name for c in checks if c.status == "FAIL"]
-        skipped = sum(c.status == "SKIP" for c in checks)
-        if failed or skipped:
-            not_run = f" ({skipped} not run)" if skipped else ""
-            typer.echo(f"{len(failed)} check(s) failed: {', '.join(failed)}{not_run}")
-            raise typer.Exit(1)
-        typer.echo(f"all {len(checks)} checks passed")

@@ -31,11 +31,8 @@ from typing import Any
 from labrl.backend import ReservoirBackend
 from labrl.errors import DivergenceError, Error, InstrumentError
 from labrl.locks import resource_lock
-from labrl.loop import make_backend, summary_of
-from labrl.plots import plot_rewards
 from labrl.recipe import Recipe
 from labrl.runs import RunDirectory, storage_error
-from labrl.task import check_task, reward_threshold
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 TrialEpisodeCallback = Callable[[int, dict[str, Any]], None]
@@ -77,6 +74,10 @@ def finish_run(run_dir: Any, recipe: Recipe, status: str, **extra: Any) -> dict[
     Raises:
         StorageError: a file could not be written (no temporary file is left).
     """
+    from labrl.loop import summary_of
+    from labrl.plots import plot_rewards  # matplotlib: only once a run has a figure to draw
+    from labrl.task import reward_threshold
+
     summary = summary_of(recipe, run_dir, status=status, **extra)
     run_dir.write_summary(summary)
     returns = run_dir.returns()
@@ -138,6 +139,10 @@ def _run(
     ``run_dirs`` are locked before the backend opens; with ``run_dirs`` None,
     ``create()`` makes the one run directory once the backend is open.
     """
+    # the loop and the task (numba, gymnasium) are imported once a run starts
+    from labrl.loop import make_backend
+    from labrl.task import check_task
+
     check_task(recipes[0], trials=len(recipes))  # bad task, bounds or memory: fail first
     if len(recipes) == 1:
         backend = make_backend(recipes[0])

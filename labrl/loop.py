@@ -34,7 +34,7 @@ from labrl.encoding import InputEncoder, make_mask, observation_bounds
 from labrl.errors import DivergenceError, InputError
 from labrl.recipe import Recipe, validate_recipe
 from labrl.replay import ReplayMemory
-from labrl.runs import EPISODE_COLUMNS, RunDirectory, moving_average, summarise
+from labrl.runs import EPISODE_COLUMNS, RunDirectory, summarise
 from labrl.task import make_env, reward_threshold, standard_score
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
@@ -439,12 +439,6 @@ def summary_of(recipe: Recipe, run_dir: RunDirectory, status: str, **extra: Any)
         status=status,
         **extra,
     )
-
-
-def ma100_last(returns: list[float]) -> float:
-    """Mean of the last (up to) 100 returns, for progress displays."""
-    tail = returns[-100:]
-    return float(moving_average(tail, len(tail))[0]) if tail else float("nan")
 
 
 __all__ = [

@@ -12,7 +12,13 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from labrl.loop import ma100_last
+from labrl.runs import moving_average
+
+
+def ma100_last(returns: list[float]) -> float:
+    """Mean of the last (up to) 100 returns, for progress displays."""
+    tail = returns[-100:]
+    return float(moving_average(tail, len(tail))[0]) if tail else float("nan")
 
 
 class EpisodeProgress:

@@ -14,7 +14,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 #: Quadrature bias of the MZM: cos^2(-pi/4) = 1/2 (Table 2's phi0).
 QUADRATURE_RAD = -math.pi / 4
@@ -56,11 +55,13 @@ def first_order_lowpass(
     ``y[k] = a y[k-1] + (1 - a) x[k]``. ``initial`` is the output before the
     first sample (default: the first sample, i.e. no start-up transient).
     """
+    from scipy.signal import lfilter  # scipy.signal takes ~1 s to import: only when filtering
+
     x = np.asarray(x, dtype=np.float64)
     a = lowpass_coefficient(step_s, bandwidth_hz)
     y0 = x[..., :1] if initial is None else np.broadcast_to(initial, x.shape[:-1] + (1,))
     zi = a * np.asarray(y0, dtype=np.float64)
-    y, _ = signal.lfilter([1 - a], [1, -a], x, axis=-1, zi=zi)
+    y, _ = lfilter([1 - a], [1, -a], x, axis=-1, zi=zi)
     return y
 
 

@@ -6,6 +6,7 @@ import csv
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -285,3 +286,22 @@ def test_plot_overlays_runs(out, tmp_path):
     assert res.returncode == 0, res.stderr
     assert fig.read_bytes()[:8] == PNG and fig.stat().st_size > 10_000
     assert run_labrl("plot", *dirs, "--out", str(tmp_path / "x.gif")).returncode == 2
+
+
+def test_the_command_line_starts_without_the_heavy_libraries():
+    # every labrl command pays for what `import labrl.cli` imports (with every plugin's
+    # command registered): matplotlib, scipy's filters and fits, pyvisa and numba wait
+    # for the command that needs them
+    code = """
+import sys
+import json
+import labrl.cli
+heavy = ("matplotlib", "scipy", "pyvisa", "numba", "gymnasium", "dask")
+print(sorted({m.split(".")[0] for m in sys.modules if m.split(".")[0] in heavy}))
+print(json.dumps(sorted(c.name or c.callback.__name__ for c in labrl.cli.app.registered_commands)))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    imported, commands = res.stdout.splitlines()
+    assert imported == "[]"
+    assert {"doctor", "calibrate", "emulate", "run", "sweep"} <= set(json.loads(commands))

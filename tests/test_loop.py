@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from labrl.errors import DivergenceError
-from labrl.loop import ma100_last, make_backend, train
+from labrl.loop import make_backend, train
+from labrl.progress import ma100_last
 from labrl.recipe import load_recipe
 from labrl.runs import RunDirectory
 

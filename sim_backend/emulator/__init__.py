@@ -122,6 +122,9 @@ class EmulatorHandle:
 
 def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     """Start both servers (call ``close()`` on the handle to stop them)."""
+    # scipy's filters (about 1 s to import) now, not inside the first request's timeout
+    import scipy.signal  # noqa: F401
+
     cfg = config or EmulatorConfig()
     timing = cfg.timing if isinstance(cfg.timing, TimingProfile) else timing_profile(cfg.timing)
     optical_bench = OpticalBench(
