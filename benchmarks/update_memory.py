@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from labrl.update_kernel import sequential_update_many
+from labrl.update_kernel import options, sequential_update_many
 
 
 def per_trial_update_us(n_trials: int, memory: int, n_nodes: int = 600, repeats: int = 7) -> float:
@@ -28,13 +28,15 @@ def per_trial_update_us(n_trials: int, memory: int, n_nodes: int = 600, repeats:
     learners = np.arange(n_trials)
     index = [rng.integers(0, memory, (n_trials, 256)) for _ in range(20)]
     args = (v, action, reward, v_next, terminated)
-    sequential_update_many(weights, *args, index[0], learners, 4e-4, 0.995)  # compile, warm up
+    opts = options(weights)
+    # compile, warm up
+    sequential_update_many(weights, *args, index[0], learners, 4e-4, 0.995, opts)
     calls = max(1, 400 // n_trials)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for i in range(calls):
-            sequential_update_many(weights, *args, index[i % 20], learners, 4e-4, 0.995)
+            sequential_update_many(weights, *args, index[i % 20], learners, 4e-4, 0.995, opts)
         times.append((time.perf_counter() - t0) / calls / n_trials * 1e6)
     return float(np.median(times))
 

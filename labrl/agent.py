@@ -1,7 +1,10 @@
 """The linear Q readout, Eq. (3)-(4), and the epsilon-greedy schedule (Methods).
 
-Only the readout is trained: ``Q(s_n, a) = w_a . v_n`` with one weight
-vector of N elements per action over the reservoir's node states v_n.
+Only the readout is trained: ``Q(s_n, a) = w_a . x(v_n)`` with one weight
+vector per action over the features x of the reservoir's node states v_n
+(:mod:`labrl.features`; the paper's readout is x = v, N weights per action).
+Beyond Eq. (4) the learner can take the max term from target weights or by
+Double Q and normalise its step (NLMS), :func:`labrl.update_kernel.general_update`.
 :class:`Readouts` trains the readouts of B lockstep trials in one compiled
 call per step; :class:`LinearQAgent` is one readout.
 """
@@ -10,14 +13,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numba
 import numpy as np
 
+from labrl.features import NodeFeatures
 from labrl.replay import ReplayBank, ReplayMemory
 from labrl.update_kernel import (
+    MAX_FROM,
     all_finite,
     mean_update,
+    options,
     sequential_update_many,
     sequential_update_many_parallel,
 )
@@ -36,13 +43,24 @@ def initial_weights(
 
 
 class LinearQAgent:
-    """Linear readout over node states, trained by Eq. (4) with experience replay.
+    """Linear readout over node features, trained by Eq. (4) with experience replay.
 
     Args:
-        weights: (A, N) readout, one row w_a per action; updated in place.
+        weights: (A, F) readout, one row w_a per action, F = features.n_features(N);
+            updated in place.
         alpha, gamma: Eq. (4)'s step size and discount.
         rng: generator for exploration and minibatch sampling.
-        update: "sequential" (Eq. (4) per sample, the paper's) or "mean".
+        update: "sequential" (Eq. (4) per sample, the paper's) or "mean" (paper's
+            readout and max term only).
+        features: the feature map x(v); default the paper's x = v.
+        target: where the max term of Eq. (4) takes its weights: "live" (Eq. (4)),
+            "target" (weights w~ copied from the live ones every ``target_every``
+            minibatches) or "double" (argmax by the live weights, value by w~).
+        target_every: K, minibatches between refreshes of w~ (before minibatch 0, K, 2K...).
+        nlms: normalised step alpha / (nlms_eps + ||x||^2).
+        nlms_eps: NLMS regulariser, in the units of ||x||^2.
+        target_weights, updates, center, scale: views into a :class:`Readouts`'
+            stacks (it passes them); None: this agent's own.
     """
 
     def __init__(
@@ -52,34 +70,80 @@ class LinearQAgent:
         gamma: float,
         rng: np.random.Generator,
         update: str = "sequential",
+        features: NodeFeatures | None = None,
+        target: str = "live",
+        target_every: int = 1,
+        nlms: bool = False,
+        nlms_eps: float = 1.0,
+        *,
+        _opts: tuple | None = None,
+        _row: int = 0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
-        self.n_actions, self.n_nodes = self.weights.shape
+        self.n_actions, n_feat = self.weights.shape
+        self.features = NodeFeatures() if features is None else features
+        self.n_nodes = n_feat - int(self.features.bias)
+        self.features.n_features(self.n_nodes)  # checks c and s against N
+        if target not in MAX_FROM:
+            raise ValueError(f"target must be one of {sorted(MAX_FROM)}, got {target!r}")
+        if update not in ("sequential", "mean"):
+            raise ValueError(f"update must be 'sequential' or 'mean', got {update!r}")
         self.alpha, self.gamma = alpha, gamma
         self.rng = rng
         self.update_rule = update
+        self.target, self.target_every, self.nlms, self.nlms_eps = (
+            target,
+            target_every,
+            nlms,
+            nlms_eps,
+        )
+        if update == "mean" and (target != "live" or nlms or not self.features.is_identity):
+            raise ValueError("update 'mean' supports only the paper's readout and max term")
+        if _opts is None:
+            c, s = self.features.kernel_arrays(self.n_nodes)
+            _opts = options(self.weights[None], center=c[None].copy(), scale=s[None].copy(),
+                            bias=self.features.bias, max_from=target, target_every=target_every,
+                            nlms=nlms, nlms_eps=nlms_eps)  # fmt: skip
+            plain = target == "live" and not nlms and self.features.is_identity
+            _opts = (plain, *_opts[1:])  # plain: the fused Eq. (4) kernels
+            if target != "live":
+                _opts[1][0] = self.weights
+        self._opts, self._row = _opts, _row
         self._scratch = np.zeros_like(self.weights)
         self._one = np.zeros(1, dtype=np.int64)
 
+    @property
+    def target_weights(self) -> np.ndarray | None:
+        """w~ (A, F) of the max term, None with the live max (Eq. (4))."""
+        return None if self.target == "live" else self._opts[1][self._row]
+
+    @property
+    def updates(self) -> int:
+        """Minibatches of Eq. (4) applied so far."""
+        return int(self._opts[2][self._row])
+
     def q_values(self, v: np.ndarray) -> np.ndarray:
-        """Eq. (3): Q(s, a) = w_a . v for every action."""
-        return self.weights @ v
+        """Eq. (3): Q(s, a) = w_a . x(v) for every action."""
+        return self.weights @ self.features.transform(v)
 
     def act(self, v: np.ndarray, epsilon: float) -> int:
         """Epsilon-greedy action: random with probability epsilon, else argmax_a Q."""
         if epsilon > 0.0 and self.rng.random() < epsilon:
             return int(self.rng.integers(self.n_actions))
-        return int(np.argmax(self.weights @ v))
+        return int(np.argmax(self.weights @ self.features.transform(v)))
 
     def learn(self, memory: ReplayMemory, batch: int) -> bool:
-        """One minibatch of Eq. (4) from ``memory``; False if the weights diverged."""
+        """One minibatch of Eq. (4) from ``memory``; False if the weights diverged.
+
+        Only for an agent built alone (a :class:`Readouts`' agents learn through it).
+        """
         index = memory.sample_indices(self.rng, batch)
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
             sequential_update_many(
                 self.weights[None], memory.v[None], memory.action[None], memory.reward[None],
                 memory.v_next[None], memory.terminated[None], index[None], self._one,
-                self.alpha, self.gamma,
+                self.alpha, self.gamma, self._opts,
             )  # fmt: skip
         else:
             mean_update(
@@ -88,24 +152,49 @@ class LinearQAgent:
             )  # fmt: skip
         return all_finite(self.weights)
 
+    def learner_state(self) -> dict[str, Any]:
+        """What ``--resume`` needs beyond the weights: the minibatch count, w~ and the features."""
+        state: dict[str, Any] = {"updates": self.updates, "features": self.features.state()}
+        if self.target != "live":
+            state["target_weights"] = self.target_weights
+        return state
+
+    def load_learner_state(self, state: dict[str, Any] | None) -> None:
+        """Restore what :meth:`learner_state` returned (None: a state without it, no-op)."""
+        if state is None:
+            return
+        self._opts[2][self._row] = int(state["updates"])
+        if "features" in state:
+            features = NodeFeatures.from_state(state["features"])
+            if features.bias != self.features.bias or (self._opts[0] and not features.is_identity):
+                raise ValueError("the saved features do not fit this readout (bias, or x = v)")
+            c, s = features.kernel_arrays(self.n_nodes)
+            self._opts[4][self._row] = c
+            self._opts[5][self._row] = s
+            self.features = features
+        if self.target != "live":
+            self._opts[1][self._row] = state["target_weights"]
+
 
 class Readouts:
     """The readouts and replay memories of B trials, trained together by Eq. (4).
 
     ``agents[i]`` acts for trial i; its weights are row i of ``weights``
-    (B, A, N) and its memory ``memories[i]`` is row i of one
+    (B, A, F) and its memory ``memories[i]`` is row i of one
     :class:`~labrl.replay.ReplayBank`, so one compiled call updates every
     trial that learns. Trial i samples its minibatch from its own agent's
     generator and runs the same kernel as a single readout, so it learns
     exactly as it would alone.
 
     Args:
-        weights: (B, A, N) float32 initial readouts; updated in place.
+        weights: (B, A, F) float32 initial readouts; updated in place.
         rngs: one generator per trial (exploration and minibatch sampling).
         alpha, gamma: Eq. (4)'s step size and discount.
         update: "sequential" (Eq. (4) per sample, the paper's) or "mean".
         capacity: replay memory per trial, transitions.
         batch: minibatch per step.
+        features: one feature map for all trials, or one per trial (same ``bias``).
+        target, target_every, nlms, nlms_eps: as :class:`LinearQAgent`, for every trial.
     """
 
     def __init__(
@@ -117,12 +206,45 @@ class Readouts:
         update: str,
         capacity: int,
         batch: int,
+        features: NodeFeatures | Sequence[NodeFeatures] | None = None,
+        target: str = "live",
+        target_every: int = 1,
+        nlms: bool = False,
+        nlms_eps: float = 1.0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
-        n_trials, _, n_nodes = self.weights.shape
+        n_trials, _, n_feat = self.weights.shape
+        if features is None or isinstance(features, NodeFeatures):
+            features = [features or NodeFeatures()] * n_trials
+        if len(features) != n_trials or len({f.bias for f in features}) != 1:
+            raise ValueError(f"Readouts: {n_trials} trials need as many features, one bias")
+        bias = features[0].bias
+        n_nodes = n_feat - int(bias)
+        arrays = [f.kernel_arrays(n_nodes) for f in features]
         self.alpha, self.gamma, self.update_rule, self.batch = alpha, gamma, update, batch
+        opts = options(
+            self.weights, center=np.stack([c for c, _ in arrays]),
+            scale=np.stack([s for _, s in arrays]), bias=bias, max_from=target,
+            target_every=target_every, nlms=nlms, nlms_eps=nlms_eps,
+        )  # fmt: skip
+        plain = target == "live" and not nlms and all(f.is_identity for f in features)
+        self._opts = (plain, *opts[1:])
         self.agents = [
-            LinearQAgent(self.weights[i], alpha, gamma, rngs[i], update) for i in range(n_trials)
+            LinearQAgent(
+                self.weights[i],
+                alpha,
+                gamma,
+                rngs[i],
+                update,
+                features[i],
+                target,
+                target_every,
+                nlms,
+                nlms_eps,
+                _opts=self._opts,
+                _row=i,
+            )  # fmt: skip
+            for i in range(n_trials)
         ]
         self.bank = ReplayBank(n_trials, capacity, n_nodes)
         self.memories = self.bank.memories()
@@ -147,7 +269,7 @@ class Readouts:
                 if self._threads > 1:
                     update = sequential_update_many_parallel
             update(w, bank.v, bank.action, bank.reward, bank.v_next, bank.terminated, index,
-                   learners, self.alpha, self.gamma)  # fmt: skip
+                   learners, self.alpha, self.gamma, self._opts)  # fmt: skip
         else:
             for i in trials:
                 mean_update(

@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from labrl.features import apply_features
+
 
 @njit(cache=True, nogil=True)
 def all_finite(weights: np.ndarray) -> bool:
@@ -224,6 +226,125 @@ def reference_sequential_update(
     return w
 
 
+#: ``max_from`` codes: where the max term of Eq. (4) takes its weights.
+MAX_FROM = {"live": 0, "target": 1, "double": 2}
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def general_update(
+    weights: np.ndarray,
+    target_weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+    center: np.ndarray,
+    scale: np.ndarray,
+    bias: bool,
+    max_from: int,
+    nlms: bool,
+    nlms_eps: float,
+    x: np.ndarray,
+    x_next: np.ndarray,
+) -> None:
+    """Eq. (4) with features, a target readout or Double Q, and an optional NLMS step; in place.
+
+    With x = (v - c) * s (+ a constant 1 with ``bias``, :mod:`labrl.features`),
+    for each sampled transition in turn::
+
+        delta = r + gamma M(x') - w_a . x
+        w_a  += alpha_eff delta x
+
+    ``max_from`` 0 (live): M = max_b w_b . x' (Eq. (4)); 1 (target):
+    M = max_b w~_b . x' with the target weights w~; 2 (double):
+    M = w~_{b*} . x', b* = argmax_b w_b . x' (Double Q). alpha_eff = alpha,
+    or with ``nlms`` alpha / (nlms_eps + ||x||^2). Terminated transitions do
+    not bootstrap. ``x``, ``x_next``: (F,) float32 scratch, F = N + bias.
+    """
+    n_actions = weights.shape[0]
+    n_feat = weights.shape[1]
+    alpha32 = np.float32(alpha)
+    gamma32 = np.float32(gamma)
+    eps32 = np.float32(nlms_eps)
+    for j in range(index.shape[0]):
+        k = index[j]
+        target = reward[k]
+        if not terminated[k]:
+            apply_features(v_next[k], center, scale, bias, x_next)
+            best_b = 0
+            best = _dot(weights[0], x_next)
+            for b in range(1, n_actions):
+                q = _dot(weights[b], x_next)
+                if q > best:
+                    best, best_b = q, b
+            if max_from == 1:
+                best = _dot(target_weights[0], x_next)
+                for b in range(1, n_actions):
+                    q = _dot(target_weights[b], x_next)
+                    if q > best:
+                        best = q
+            elif max_from == 2:
+                best = _dot(target_weights[best_b], x_next)
+            target += gamma32 * best
+        apply_features(v[k], center, scale, bias, x)
+        wa = weights[action[k]]
+        step = alpha32 * (target - _dot(wa, x))
+        if nlms:
+            step = step / (eps32 + _dot(x, x))
+        for i in range(n_feat):
+            wa[i] += step * x[i]
+
+
+def reference_update(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    alpha: float,
+    gamma: float,
+    target_weights: np.ndarray | None = None,
+    center: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
+    bias: bool = False,
+    max_from: str = "live",
+    nlms: bool = False,
+    nlms_eps: float = 1.0,
+) -> np.ndarray:
+    """Plain float64 numpy version of :func:`general_update` (for tests), returns new weights."""
+    w = weights.astype(np.float64)
+    wt = w.copy() if target_weights is None else target_weights.astype(np.float64)
+    c = 0.0 if center is None else center.astype(np.float64)
+    s = 1.0 if scale is None else scale.astype(np.float64)
+
+    def feat(u: np.ndarray) -> np.ndarray:
+        x = (u.astype(np.float64) - c) * s
+        return np.append(x, 1.0) if bias else x
+
+    for k in index:
+        target = float(reward[k])
+        if not terminated[k]:
+            xn = feat(v_next[k])
+            if max_from == "live":
+                m = np.max(w @ xn)
+            elif max_from == "target":
+                m = np.max(wt @ xn)
+            else:
+                m = wt[int(np.argmax(w @ xn))] @ xn
+            target += gamma * float(m)
+        x = feat(v[k])
+        a = int(action[k])
+        step = alpha / (nlms_eps + x @ x) if nlms else alpha
+        w[a] += step * (target - w[a] @ x) * x
+    return w
+
+
 @njit(cache=True, nogil=True)
 def _update_trial(
     weights: np.ndarray,
@@ -236,8 +357,39 @@ def _update_trial(
     t: int,
     alpha: float,
     gamma: float,
+    opts: tuple,
 ) -> None:
-    """Eq. (4) over trial ``t``'s minibatch with the kernel for its number of actions."""
+    """Trial ``t``'s minibatch: Eq. (4) with the kernel for its number of actions, or with
+    the options of :func:`sequential_update_many` through :func:`general_update`."""
+    (plain, target_weights, updates, target_every, center, scale, bias, max_from, nlms,
+     nlms_eps, scratch) = opts  # fmt: skip
+    if max_from != 0 and updates[t] % target_every == 0:
+        target_weights[t][:] = weights[t]  # refresh w~ before minibatches 0, K, 2K, ...
+    updates[t] += 1
+    if not plain:
+        general_update(
+            weights[t], target_weights[t], v[t], action[t], reward[t], v_next[t], terminated[t],
+            index[t], alpha, gamma, center[t], scale[t], bias, max_from, nlms, nlms_eps,
+            scratch[t, 0], scratch[t, 1],
+        )  # fmt: skip
+        return
+    _plain_trial(weights, v, action, reward, v_next, terminated, index, t, alpha, gamma)
+
+
+@njit(cache=True, nogil=True)
+def _plain_trial(
+    weights: np.ndarray,
+    v: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    v_next: np.ndarray,
+    terminated: np.ndarray,
+    index: np.ndarray,
+    t: int,
+    alpha: float,
+    gamma: float,
+) -> None:
+    """Eq. (4) over trial ``t``'s minibatch with the fused kernel for its number of actions."""
     n_actions = weights.shape[1]
     if n_actions == 2:
         sequential_update_2(
@@ -268,16 +420,27 @@ def sequential_update_many(
     learners: np.ndarray,
     alpha: float,
     gamma: float,
+    opts: tuple | None = None,
 ) -> None:
     """Eq. (4) for several trials in one call (lockstep trials, ``labrl.agent.Readouts``).
 
-    ``weights`` (T, A, N), memories (T, M, N) / (T, M), ``index`` (T, batch);
-    only the trials listed in ``learners`` update. Each trial runs the same
-    compiled kernel as a single trial does, so results are identical.
+    ``weights`` (T, A, F), memories (T, M, N) / (T, M), ``index`` (T, batch);
+    only the trials listed in ``learners`` update. ``opts`` None is the
+    paper's Eq. (4); otherwise (:func:`options`) it holds the per-trial
+    target weights (T, A, F), minibatch counters (T,), feature arrays (T, N)
+    and scratch, and the learner's settings. With the paper's settings (None,
+    or ``plain``) each trial runs the fused Eq. (4) kernel for its number of
+    actions; otherwise :func:`general_update`. Each trial runs
+    the kernel a single trial runs, so results are identical.
     """
+    if opts is None:  # the paper's Eq. (4)
+        for j in range(learners.shape[0]):
+            _plain_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
+                         alpha, gamma)  # fmt: skip
+        return
     for j in range(learners.shape[0]):
         _update_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
-                      alpha, gamma)  # fmt: skip
+                      alpha, gamma, opts)  # fmt: skip
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -292,6 +455,7 @@ def sequential_update_many_parallel(
     learners: np.ndarray,
     alpha: float,
     gamma: float,
+    opts: tuple | None = None,
 ) -> None:
     """``sequential_update_many`` with the trials spread over numba's threads.
 
@@ -300,6 +464,54 @@ def sequential_update_many_parallel(
     when the trials' memories do not fit in cache: each core then brings its
     own share of memory bandwidth (benchmarks/update_memory.py).
     """
+    if opts is None:  # the paper's Eq. (4)
+        for j in prange(learners.shape[0]):
+            _plain_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
+                         alpha, gamma)  # fmt: skip
+        return
     for j in prange(learners.shape[0]):
         _update_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
-                      alpha, gamma)  # fmt: skip
+                      alpha, gamma, opts)  # fmt: skip
+
+
+def options(
+    weights: np.ndarray,
+    target_weights: np.ndarray | None = None,
+    updates: np.ndarray | None = None,
+    target_every: int = 1,
+    center: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
+    bias: bool = False,
+    max_from: str = "live",
+    nlms: bool = False,
+    nlms_eps: float = 1.0,
+) -> tuple:
+    """The ``opts`` tuple of :func:`sequential_update_many` for weights (T, A, F).
+
+    ``plain`` (the fused Eq. (4) kernels) when c, s are None, no bias, the
+    live max and no NLMS; a caller passing c = 0 and s = 1 for the paper's
+    readout may set it in the tuple's first place (the same result).
+
+    ``center``/``scale`` (T, N) float32 (None: 0 and 1); ``target_weights``
+    (T, A, F) float32 and ``updates`` (T,) int64 are updated in place (None:
+    allocated here, fine for the live max).
+    """
+    n_trials, _, n_feat = weights.shape
+    n_nodes = n_feat - int(bias)
+    plain = center is None and scale is None and not bias and max_from == "live" and not nlms
+    if max_from not in MAX_FROM:
+        raise ValueError(f"max_from must be one of {sorted(MAX_FROM)}, got {max_from!r}")
+    if target_weights is None:
+        target_weights = np.zeros(weights.shape if max_from != "live" else (n_trials, 1, 1),
+                                  np.float32)  # fmt: skip
+    if updates is None:
+        updates = np.zeros(n_trials, np.int64)
+    if center is None:
+        center = np.zeros((n_trials, n_nodes), np.float32)
+    if scale is None:
+        scale = np.ones((n_trials, n_nodes), np.float32)
+    if target_every < 1:
+        raise ValueError(f"target_every must be >= 1, got {target_every}")
+    scratch = np.zeros((n_trials, 2, n_feat), np.float32)
+    return (plain, target_weights, updates, int(target_every), center, scale, bool(bias),
+            MAX_FROM[max_from], bool(nlms), float(nlms_eps), scratch)  # fmt: skip

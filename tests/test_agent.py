@@ -10,6 +10,7 @@ from labrl.replay import ReplayMemory
 from labrl.update_kernel import (
     all_finite,
     mean_update,
+    options,
     reference_sequential_update,
     sequential_update,
     sequential_update_many,
@@ -56,7 +57,7 @@ def test_compiled_sequential_update_equals_plain_sequential(n_actions):
     got = w.copy()  # the fused 2- and 3-action kernels, as LinearQAgent.learn calls them
     mem = args[:5]
     sequential_update_many(got[None], *(a[None] for a in mem), idx[None], np.zeros(1, np.int64),
-                           4e-4, 0.995)  # fmt: skip
+                           4e-4, 0.995, options(got[None]))  # fmt: skip
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
 
 
