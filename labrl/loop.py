@@ -146,6 +146,7 @@ class Trial:
             "weights": self.agent.weights,
             "agent_rng": self.agent.rng.bit_generator.state,
             "memory": self.memory.state(),
+            "learner": self.agent.learner_state(),
             "backend": backend.get_state(self.index),
             "mask": self.encoder.mask,
         }
@@ -157,6 +158,7 @@ class Trial:
         self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
         self.agent.weights[:] = state["weights"]
         self.agent.rng.bit_generator.state = state["agent_rng"]
+        self.agent.load_learner_state(state.get("learner"))
         self.memory.load_state(state["memory"])
         backend.set_state(state["backend"], self.index)
 
