@@ -1,50 +1,87 @@
-"""Eq. (4) update time per trial against the replay memory's size and the number of trials.
+"""Eq. (4) update time per trial against the replay memory's size, storage and trials.
 
 ``python -m benchmarks.update_memory`` prints the per-trial time of one
 256-sample minibatch (600 nodes, 2 actions) of ``sequential_update_many`` for
-1 or 16 trials with 300 or 4,000 stored transitions each: whether the update
-is bound by memory bandwidth rather than arithmetic (docs/benchmarks.md).
+1 or 16 trials with 300 or 4,000 stored transitions each (episodes of 20
+steps, each node vector stored once), with float32 node vectors (as ``dde``
+stores them) and with uint8 codes of an 8-bit ADC (as ``sim`` does), and for
+16 trials on numba's threads: whether the update is bound by memory
+bandwidth or by arithmetic (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import time
 
+import numba
 import numpy as np
 
-from labrl.update_kernel import options, sequential_update_many
+from labrl.replay import ReplayBank
+from labrl.update_kernel import options, sequential_update_many, sequential_update_many_parallel
+
+#: The 8-bit ADC of ``sim``'s default settings: 256 levels over [-0.1, 1.1].
+ADC_LEVELS = (np.arange(256) * (1.2 / 255) - 0.1).astype(np.float32)
 
 
-def per_trial_update_us(n_trials: int, memory: int, n_nodes: int = 600, repeats: int = 7) -> float:
-    """Median over ``repeats`` of the per-trial time of one minibatch, us."""
+def filled_bank(
+    n_trials: int, memory: int, n_nodes: int = 600, codes: bool = False, episode: int = 20
+) -> ReplayBank:
+    """A bank of ``n_trials`` full memories of random node vectors in episodes of ``episode``."""
     rng = np.random.default_rng(0)
-    shape = (n_trials, memory)
-    v = rng.random((*shape, n_nodes), dtype=np.float32)
-    v_next = rng.random((*shape, n_nodes), dtype=np.float32)
-    action = rng.integers(0, 2, shape)
-    reward = np.zeros(shape, np.float32)
-    terminated = np.zeros(shape, bool)
+    bank = ReplayBank(n_trials, memory, n_nodes, ADC_LEVELS if codes else None)
+
+    def vector() -> np.ndarray:
+        if codes:
+            return ADC_LEVELS[rng.integers(0, 256, n_nodes)]
+        return rng.random(n_nodes, dtype=np.float32)
+
+    for m in bank.memories():
+        v = vector()
+        for k in range(memory):
+            v_next = vector()
+            m.add(v, int(rng.integers(0, 2)), 0.0, v_next, False)
+            v = vector() if (k + 1) % episode == 0 else v_next
+    return bank
+
+
+def per_trial_update_us(
+    n_trials: int,
+    memory: int,
+    n_nodes: int = 600,
+    repeats: int = 7,
+    codes: bool = False,
+    parallel: bool = False,
+) -> tuple[float, int]:
+    """(median over ``repeats`` of the per-trial time of one minibatch in us, bank bytes)."""
+    rng = np.random.default_rng(0)
+    bank = filled_bank(n_trials, memory, n_nodes, codes)
     weights = rng.uniform(-1e-4, 1e-4, (n_trials, 2, n_nodes)).astype(np.float32)
     learners = np.arange(n_trials)
     index = [rng.integers(0, memory, (n_trials, 256)) for _ in range(20)]
-    args = (v, action, reward, v_next, terminated)
     opts = options(weights)
-    # compile, warm up
-    sequential_update_many(weights, *args, index[0], learners, 4e-4, 0.995, opts)
+    arrays = bank.arrays()
+    update = sequential_update_many_parallel if parallel else sequential_update_many
+    update(weights, arrays, index[0], learners, 4e-4, 0.995, opts)  # compile, warm up
     calls = max(1, 400 // n_trials)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for i in range(calls):
-            sequential_update_many(weights, *args, index[i % 20], learners, 4e-4, 0.995, opts)
+            update(weights, arrays, index[i % 20], learners, 4e-4, 0.995, opts)
         times.append((time.perf_counter() - t0) / calls / n_trials * 1e6)
-    return float(np.median(times))
+    return float(np.median(times)), bank.nbytes
 
 
 if __name__ == "__main__":
-    for n_trials, memory in ((1, 300), (1, 4000), (16, 300), (16, 4000)):
-        mib = n_trials * memory * 600 * 4 * 2 / 2**20
-        us = per_trial_update_us(n_trials, memory)
-        print(
-            f"{n_trials:2d} trials x {memory:4d} transitions ({mib:6.1f} MiB): {us:6.1f} us/trial"
-        )
+    cases = [(t, m, False) for t in (1, 16) for m in (300, 4000)]
+    if numba.get_num_threads() > 1:
+        cases.append((16, 4000, True))
+    for codes in (False, True):
+        for n_trials, memory, parallel in cases:
+            us, nbytes = per_trial_update_us(n_trials, memory, codes=codes, parallel=parallel)
+            kind = "uint8 codes" if codes else "float32    "
+            how = f", {numba.get_num_threads()} threads" if parallel else ""
+            print(
+                f"{kind} {n_trials:2d} trials x {memory:4d} transitions "
+                f"({nbytes / 2**20:6.1f} MiB{how}): {us:6.1f} us/trial"
+            )

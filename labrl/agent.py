@@ -140,16 +140,11 @@ class LinearQAgent:
         index = memory.sample_indices(self.rng, batch)
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
-            sequential_update_many(
-                self.weights[None], memory.v[None], memory.action[None], memory.reward[None],
-                memory.v_next[None], memory.terminated[None], index[None], self._one,
-                self.alpha, self.gamma, self._opts,
-            )  # fmt: skip
+            sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
+                                   self.alpha, self.gamma, self._opts)  # fmt: skip
         else:
-            mean_update(
-                self.weights, memory.v, memory.action, memory.reward, memory.v_next,
-                memory.terminated, index, self.alpha, self.gamma, self._scratch,
-            )  # fmt: skip
+            mean_update(self.weights, memory.trial_arrays(), index, self.alpha, self.gamma,
+                        self._opts[-1][self._row], self._scratch)  # fmt: skip
         return all_finite(self.weights)
 
     def learner_state(self) -> dict[str, Any]:
@@ -195,6 +190,8 @@ class Readouts:
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
         target, target_every, nlms, nlms_eps: as :class:`LinearQAgent`, for every trial.
+        node_levels: the values the backend's node states take (``node_levels``), so the
+            memories store codes (:mod:`labrl.replay`); None: float32.
     """
 
     def __init__(
@@ -211,6 +208,7 @@ class Readouts:
         target_every: int = 1,
         nlms: bool = False,
         nlms_eps: float = 1.0,
+        node_levels: np.ndarray | None = None,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -246,7 +244,7 @@ class Readouts:
             )  # fmt: skip
             for i in range(n_trials)
         ]
-        self.bank = ReplayBank(n_trials, capacity, n_nodes)
+        self.bank = ReplayBank(n_trials, capacity, n_nodes, node_levels)
         self.memories = self.bank.memories()
         self._index = np.zeros((n_trials, batch), dtype=np.int64)
         self._all = np.arange(n_trials, dtype=np.int64)
@@ -268,13 +266,9 @@ class Readouts:
                 self._threads = self._threads or numba.get_num_threads()
                 if self._threads > 1:
                     update = sequential_update_many_parallel
-            update(w, bank.v, bank.action, bank.reward, bank.v_next, bank.terminated, index,
-                   learners, self.alpha, self.gamma, self._opts)  # fmt: skip
+            update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:
-                mean_update(
-                    w[i], bank.v[i], bank.action[i], bank.reward[i], bank.v_next[i],
-                    bank.terminated[i], index[i], self.alpha, self.gamma,
-                    self._scratch,
-                )  # fmt: skip
+                mean_update(w[i], self.memories[i].trial_arrays(), index[i], self.alpha,
+                            self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
         return [i for i in trials if not all_finite(w[i])]

@@ -71,19 +71,30 @@ def collect(backend: str | None = None, quick: bool = False) -> dict[str, Figure
     return dict(sorted(results.items()))
 
 
-def agent_update_figure(quick: bool = False, n_actions: int = 2, n_nodes: int = 600) -> Figure:
-    """``agent.update_us``: Eq. (4) over one 256-transition minibatch, full 4,000 memory."""
+def agent_update_figure(
+    quick: bool = False, n_actions: int = 2, n_nodes: int = 600, codes: bool = False
+) -> Figure:
+    """``agent.update_us``: Eq. (4) over one 256-transition minibatch, full 4,000 memory.
+
+    The memory holds episodes of 20 steps of random node vectors, each stored
+    once: float32 (as ``dde`` stores them) or, with ``codes``, uint8 codes of
+    an 8-bit ADC's 256 levels (as ``sim`` does: ``agent.update_us.codes``).
+    """
     from labrl.agent import LinearQAgent, initial_weights
     from labrl.replay import ReplayMemory
 
     rng = np.random.default_rng(0)
-    memory = ReplayMemory(4000, n_nodes)
-    memory.v[:] = rng.random(memory.v.shape, dtype=np.float32)
-    memory.v_next[:] = rng.random(memory.v.shape, dtype=np.float32)
-    memory.action[:] = rng.integers(0, n_actions, memory.capacity)
-    memory.terminated[:] = rng.random(memory.capacity) < 0.05
-    memory.reward[:] = -memory.terminated.astype(np.float32)
-    memory.size = memory.capacity
+    levels = (np.arange(256) * (1.2 / 255) - 0.1).astype(np.float32)
+    memory = ReplayMemory(4000, n_nodes, node_levels=levels if codes else None)
+
+    def vector() -> np.ndarray:
+        return levels[rng.integers(0, 256, n_nodes)] if codes else rng.random(n_nodes, np.float32)
+
+    v = vector()
+    for k in range(memory.capacity):
+        v_next, done = vector(), rng.random() < 0.05
+        memory.add(v, int(rng.integers(0, n_actions)), -float(done), v_next, done)
+        v = vector() if (k + 1) % 20 == 0 else v_next
     agent = LinearQAgent(initial_weights(rng, n_actions, n_nodes), 4e-4, 0.995, rng)
     return time_per_call(
         lambda: agent.learn(memory, 256), calls=200 if quick else 2000, repeats=3 if quick else 7
@@ -94,4 +105,7 @@ def core_figures(backend: str | None, quick: bool) -> dict[str, Figure]:
     """The core's own figures (not tied to a backend)."""
     if backend is not None:
         return {}
-    return {"agent.update_us": agent_update_figure(quick)}
+    return {
+        "agent.update_us": agent_update_figure(quick),
+        "agent.update_us.codes": agent_update_figure(quick, codes=True),
+    }

@@ -6,18 +6,28 @@ the averaged step does not learn):
 
     w_a += alpha [r + gamma max_b w_b . v' - w_a . v] v,   a = a_j
 
-Terminated transitions do not bootstrap (the max term is dropped). The
-kernels work on float32 rows gathered by index straight from the replay
-memory, with contiguous inner loops that numba vectorises; they allocate
-nothing per call.
+Terminated transitions do not bootstrap (the max term is dropped).
+:func:`general_update` adds node features, a target or Double-Q max term
+and a normalised step (NLMS). The kernels read a replay memory as
+:mod:`labrl.replay` stores it, the tuple ``memory = (nodes, levels,
+v_index, next_index, action, reward, terminated)``: transition k's v is
+row ``v_index[k]`` of ``nodes`` and v' row ``next_index[k]``, float32 rows
+read in place or codes decoded through the float32 table ``levels`` into
+a scratch row (:func:`node_row`), so both storages give the same float32
+operands and the same results bit for bit. The inner loops are contiguous
+float32 loops that numba vectorises; nothing is allocated per call.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import overload
 
 from labrl.features import apply_features
+
+#: ``max_from`` codes: where the max term of Eq. (4) takes its weights.
+MAX_FROM = {"live": 0, "target": 1, "double": 2}
 
 
 @njit(cache=True, nogil=True)
@@ -34,6 +44,30 @@ def all_finite(weights: np.ndarray) -> bool:
     return True
 
 
+def node_row(nodes: np.ndarray, levels: np.ndarray, slot: int, out: np.ndarray) -> np.ndarray:
+    """Row ``slot`` of ``nodes`` (S, N) as float32: the row itself, or its codes decoded
+    through ``levels`` into ``out[:N]`` (exact: a table look-up)."""
+    if nodes.dtype == np.float32:
+        return nodes[slot]
+    out[: nodes.shape[1]] = levels[nodes[slot]]
+    return out[: nodes.shape[1]]
+
+
+@overload(node_row, jit_options={"nogil": True})
+def _node_row_compiled(nodes, levels, slot, out):  # noqa: ANN001, ANN202 - numba types
+    if nodes.dtype == types.float32:
+        return lambda nodes, levels, slot, out: nodes[slot]
+
+    def decode(nodes, levels, slot, out):  # noqa: ANN001, ANN202
+        row = nodes[slot]
+        n = row.shape[0]
+        for i in range(n):
+            out[i] = levels[row[i]]
+        return out[:n]
+
+    return decode
+
+
 @njit(cache=True, fastmath=True, nogil=True)
 def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
     acc = np.float32(0.0)
@@ -43,43 +77,32 @@ def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
 
 
 @njit(cache=True, fastmath=True, nogil=True)
-def _td_target(
-    weights: np.ndarray, reward: np.float32, terminated: bool, v_next: np.ndarray, gamma: np.float32
-) -> np.float32:
-    """r + gamma max_b w_b . v' (r alone for a terminated transition), any number of actions."""
-    if terminated:
-        return reward
-    best = _dot(weights[0], v_next)
-    for b in range(1, weights.shape[0]):
-        q = _dot(weights[b], v_next)
-        if q > best:
-            best = q
-    return reward + gamma * best
-
-
-@njit(cache=True, fastmath=True, nogil=True)
 def sequential_update(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    alpha: float,
-    gamma: float,
-) -> None:
-    """Eq. (4) for transitions ``index[0], index[1], ...`` in order; in place.
+    weights: np.ndarray, memory: tuple, index: np.ndarray, alpha: float, gamma: float,
+    scratch: np.ndarray,
+) -> None:  # fmt: skip
+    """Eq. (4) for transitions ``index[0], index[1], ...`` in order, any number of
+    actions; in place. ``scratch`` (2, N) float32 (decoded rows).
 
     Check the weights with :func:`all_finite` afterwards.
     """
+    nodes, levels, v_index, next_index, action, reward, terminated = memory
+    n_actions = weights.shape[0]
     n = weights.shape[1]
     alpha32 = np.float32(alpha)
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
-        vk = v[k]
-        target = _td_target(weights, reward[k], terminated[k], v_next[k], gamma32)
+        target = reward[k]
+        if not terminated[k]:
+            vn = node_row(nodes, levels, next_index[k], scratch[1])
+            best = _dot(weights[0], vn)
+            for b in range(1, n_actions):
+                q = _dot(weights[b], vn)
+                if q > best:
+                    best = q
+            target = reward[k] + gamma32 * best
+        vk = node_row(nodes, levels, v_index[k], scratch[0])
         a = action[k]
         wa = weights[a]
         step = alpha32 * (target - _dot(wa, vk))
@@ -89,18 +112,12 @@ def sequential_update(
 
 @njit(cache=True, fastmath=True, nogil=True)
 def sequential_update_2(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    alpha: float,
-    gamma: float,
-) -> None:
+    weights: np.ndarray, memory: tuple, index: np.ndarray, alpha: float, gamma: float,
+    scratch: np.ndarray,
+) -> None:  # fmt: skip
     """``sequential_update`` for two actions (CartPole): the three dot products of a
     sample in one pass over the nodes, then the rank-1 step."""
+    nodes, levels, v_index, next_index, action, reward, terminated = memory
     n = weights.shape[1]
     w0 = weights[0]
     w1 = weights[1]
@@ -108,8 +125,8 @@ def sequential_update_2(
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
-        vk = v[k]
-        vn = v_next[k]
+        vk = node_row(nodes, levels, v_index[k], scratch[0])
+        vn = node_row(nodes, levels, next_index[k], scratch[1])
         wa = weights[action[k]]
         d0 = np.float32(0.0)
         d1 = np.float32(0.0)
@@ -129,17 +146,11 @@ def sequential_update_2(
 
 @njit(cache=True, fastmath=True, nogil=True)
 def sequential_update_3(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    alpha: float,
-    gamma: float,
-) -> None:
+    weights: np.ndarray, memory: tuple, index: np.ndarray, alpha: float, gamma: float,
+    scratch: np.ndarray,
+) -> None:  # fmt: skip
     """``sequential_update`` for three actions (MountainCar, Acrobot), fused as for two."""
+    nodes, levels, v_index, next_index, action, reward, terminated = memory
     n = weights.shape[1]
     w0 = weights[0]
     w1 = weights[1]
@@ -148,8 +159,8 @@ def sequential_update_3(
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
-        vk = v[k]
-        vn = v_next[k]
+        vk = node_row(nodes, levels, v_index[k], scratch[0])
+        vn = node_row(nodes, levels, next_index[k], scratch[1])
         wa = weights[action[k]]
         d0 = np.float32(0.0)
         d1 = np.float32(0.0)
@@ -171,37 +182,39 @@ def sequential_update_3(
 
 @njit(cache=True, fastmath=True, nogil=True)
 def mean_update(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    alpha: float,
-    gamma: float,
-    scratch: np.ndarray,
-) -> None:
+    weights: np.ndarray, memory: tuple, index: np.ndarray, alpha: float, gamma: float,
+    scratch: np.ndarray, accum: np.ndarray,
+) -> None:  # fmt: skip
     """Eq. (4) averaged over the minibatch: every error from the same weights, one step.
 
-    ``scratch`` is a float32 array shaped like ``weights``. Kept for the
+    ``accum`` is a float32 array shaped like ``weights``. Kept for the
     ablation in PAPER_NOTES.md; the paper's procedure is ``sequential_update``.
     """
+    nodes, levels, v_index, next_index, action, reward, terminated = memory
     n_actions = weights.shape[0]
     n = weights.shape[1]
-    scratch[:] = 0.0
+    gamma32 = np.float32(gamma)
+    accum[:] = 0.0
     for j in range(index.shape[0]):
         k = index[j]
-        vk = v[k]
-        target = _td_target(weights, reward[k], terminated[k], v_next[k], np.float32(gamma))
+        target = reward[k]
+        if not terminated[k]:
+            vn = node_row(nodes, levels, next_index[k], scratch[1])
+            best = _dot(weights[0], vn)
+            for b in range(1, n_actions):
+                q = _dot(weights[b], vn)
+                if q > best:
+                    best = q
+            target = reward[k] + gamma32 * best
+        vk = node_row(nodes, levels, v_index[k], scratch[0])
         a = action[k]
         err = target - _dot(weights[a], vk)
         for i in range(n):
-            scratch[a, i] += err * vk[i]
+            accum[a, i] += err * vk[i]
     scale = np.float32(alpha / index.shape[0])
     for b in range(n_actions):
         for i in range(n):
-            weights[b, i] += scale * scratch[b, i]
+            weights[b, i] += scale * accum[b, i]
 
 
 def reference_sequential_update(
@@ -215,7 +228,8 @@ def reference_sequential_update(
     alpha: float,
     gamma: float,
 ) -> np.ndarray:
-    """Plain float64 numpy version of ``sequential_update`` (for tests), returns new weights."""
+    """Plain float64 numpy version of ``sequential_update`` (for tests) on decoded rows
+    ``v``/``v_next`` (M, N) per transition; returns new weights."""
     w = weights.astype(np.float64)
     for k in index:
         target = float(reward[k])
@@ -226,31 +240,12 @@ def reference_sequential_update(
     return w
 
 
-#: ``max_from`` codes: where the max term of Eq. (4) takes its weights.
-MAX_FROM = {"live": 0, "target": 1, "double": 2}
-
-
 @njit(cache=True, fastmath=True, nogil=True)
 def general_update(
-    weights: np.ndarray,
-    target_weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    alpha: float,
-    gamma: float,
-    center: np.ndarray,
-    scale: np.ndarray,
-    bias: bool,
-    max_from: int,
-    nlms: bool,
-    nlms_eps: float,
-    x: np.ndarray,
-    x_next: np.ndarray,
-) -> None:
+    weights: np.ndarray, target_weights: np.ndarray, memory: tuple, index: np.ndarray,
+    alpha: float, gamma: float, center: np.ndarray, scale: np.ndarray, bias: bool,
+    max_from: int, nlms: bool, nlms_eps: float, x: np.ndarray, x_next: np.ndarray,
+) -> None:  # fmt: skip
     """Eq. (4) with features, a target readout or Double Q, and an optional NLMS step; in place.
 
     With x = (v - c) * s (+ a constant 1 with ``bias``, :mod:`labrl.features`),
@@ -265,6 +260,7 @@ def general_update(
     or with ``nlms`` alpha / (nlms_eps + ||x||^2). Terminated transitions do
     not bootstrap. ``x``, ``x_next``: (F,) float32 scratch, F = N + bias.
     """
+    nodes, levels, v_index, next_index, action, reward, terminated = memory
     n_actions = weights.shape[0]
     n_feat = weights.shape[1]
     alpha32 = np.float32(alpha)
@@ -274,7 +270,8 @@ def general_update(
         k = index[j]
         target = reward[k]
         if not terminated[k]:
-            apply_features(v_next[k], center, scale, bias, x_next)
+            apply_features(node_row(nodes, levels, next_index[k], x_next), center, scale, bias,
+                           x_next)  # fmt: skip
             best_b = 0
             best = _dot(weights[0], x_next)
             for b in range(1, n_actions):
@@ -290,7 +287,7 @@ def general_update(
             elif max_from == 2:
                 best = _dot(target_weights[best_b], x_next)
             target += gamma32 * best
-        apply_features(v[k], center, scale, bias, x)
+        apply_features(node_row(nodes, levels, v_index[k], x), center, scale, bias, x)
         wa = weights[action[k]]
         step = alpha32 * (target - _dot(wa, x))
         if nlms:
@@ -346,117 +343,65 @@ def reference_update(
 
 
 @njit(cache=True, nogil=True)
+def _trial_memory(memory: tuple, t: int) -> tuple:
+    """Trial ``t``'s rows of a bank's stacked memory (``levels`` is shared)."""
+    nodes, levels, v_index, next_index, action, reward, terminated = memory
+    return (nodes[t], levels, v_index[t], next_index[t], action[t], reward[t], terminated[t])
+
+
+@njit(cache=True, nogil=True)
 def _update_trial(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    t: int,
-    alpha: float,
-    gamma: float,
+    weights: np.ndarray, memory: tuple, index: np.ndarray, t: int, alpha: float, gamma: float,
     opts: tuple,
-) -> None:
-    """Trial ``t``'s minibatch: Eq. (4) with the kernel for its number of actions, or with
-    the options of :func:`sequential_update_many` through :func:`general_update`."""
+) -> None:  # fmt: skip
+    """Trial ``t``'s minibatch: Eq. (4) with the fused kernel for its number of actions
+    (``plain``), or with the options of :func:`options` through :func:`general_update`."""
     (plain, target_weights, updates, target_every, center, scale, bias, max_from, nlms,
      nlms_eps, scratch) = opts  # fmt: skip
     if max_from != 0 and updates[t] % target_every == 0:
         target_weights[t][:] = weights[t]  # refresh w~ before minibatches 0, K, 2K, ...
     updates[t] += 1
+    mem = _trial_memory(memory, t)
     if not plain:
-        general_update(
-            weights[t], target_weights[t], v[t], action[t], reward[t], v_next[t], terminated[t],
-            index[t], alpha, gamma, center[t], scale[t], bias, max_from, nlms, nlms_eps,
-            scratch[t, 0], scratch[t, 1],
-        )  # fmt: skip
+        general_update(weights[t], target_weights[t], mem, index[t], alpha, gamma, center[t],
+                       scale[t], bias, max_from, nlms, nlms_eps, scratch[t, 0],
+                       scratch[t, 1])  # fmt: skip
         return
-    _plain_trial(weights, v, action, reward, v_next, terminated, index, t, alpha, gamma)
-
-
-@njit(cache=True, nogil=True)
-def _plain_trial(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    t: int,
-    alpha: float,
-    gamma: float,
-) -> None:
-    """Eq. (4) over trial ``t``'s minibatch with the fused kernel for its number of actions."""
     n_actions = weights.shape[1]
     if n_actions == 2:
-        sequential_update_2(
-            weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
-            alpha, gamma,
-        )  # fmt: skip
+        sequential_update_2(weights[t], mem, index[t], alpha, gamma, scratch[t])
     elif n_actions == 3:
-        sequential_update_3(
-            weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
-            alpha, gamma,
-        )  # fmt: skip
+        sequential_update_3(weights[t], mem, index[t], alpha, gamma, scratch[t])
     else:
-        sequential_update(
-            weights[t], v[t], action[t], reward[t], v_next[t], terminated[t], index[t],
-            alpha, gamma,
-        )  # fmt: skip
+        sequential_update(weights[t], mem, index[t], alpha, gamma, scratch[t])
 
 
 @njit(cache=True, nogil=True)
 def sequential_update_many(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    learners: np.ndarray,
-    alpha: float,
-    gamma: float,
-    opts: tuple | None = None,
-) -> None:
+    weights: np.ndarray, memory: tuple, index: np.ndarray, learners: np.ndarray, alpha: float,
+    gamma: float, opts: tuple,
+) -> None:  # fmt: skip
     """Eq. (4) for several trials in one call (lockstep trials, ``labrl.agent.Readouts``).
 
-    ``weights`` (T, A, F), memories (T, M, N) / (T, M), ``index`` (T, batch);
-    only the trials listed in ``learners`` update. ``opts`` None is the
-    paper's Eq. (4); otherwise (:func:`options`) it holds the per-trial
-    target weights (T, A, F), minibatch counters (T,), feature arrays (T, N)
-    and scratch, and the learner's settings. With the paper's settings (None,
-    or ``plain``) each trial runs the fused Eq. (4) kernel for its number of
-    actions; otherwise :func:`general_update`. Each trial runs
-    the kernel a single trial runs, so results are identical.
+    ``weights`` (T, A, F); ``memory`` a :class:`~labrl.replay.ReplayBank`'s
+    stacked arrays (``nodes`` (T, S, N), indices and fields (T, M), ``levels``
+    shared); ``index`` (T, batch); only the trials listed in ``learners``
+    update. ``opts`` (:func:`options`) holds the per-trial target weights
+    (T, A, F), minibatch counters (T,), feature arrays (T, N) and scratch,
+    and the learner's settings. With the paper's settings (``plain``) each
+    trial runs the fused Eq. (4) kernel for its number of actions; otherwise
+    :func:`general_update`. Each trial runs the kernel a single trial runs,
+    so results are identical.
     """
-    if opts is None:  # the paper's Eq. (4)
-        for j in range(learners.shape[0]):
-            _plain_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
-                         alpha, gamma)  # fmt: skip
-        return
     for j in range(learners.shape[0]):
-        _update_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
-                      alpha, gamma, opts)  # fmt: skip
+        _update_trial(weights, memory, index, learners[j], alpha, gamma, opts)
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def sequential_update_many_parallel(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    learners: np.ndarray,
-    alpha: float,
-    gamma: float,
-    opts: tuple | None = None,
-) -> None:
+    weights: np.ndarray, memory: tuple, index: np.ndarray, learners: np.ndarray, alpha: float,
+    gamma: float, opts: tuple,
+) -> None:  # fmt: skip
     """``sequential_update_many`` with the trials spread over numba's threads.
 
     Trials are independent and each runs whole on one thread with the same
@@ -464,14 +409,8 @@ def sequential_update_many_parallel(
     when the trials' memories do not fit in cache: each core then brings its
     own share of memory bandwidth (benchmarks/update_memory.py).
     """
-    if opts is None:  # the paper's Eq. (4)
-        for j in prange(learners.shape[0]):
-            _plain_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
-                         alpha, gamma)  # fmt: skip
-        return
     for j in prange(learners.shape[0]):
-        _update_trial(weights, v, action, reward, v_next, terminated, index, learners[j],
-                      alpha, gamma, opts)  # fmt: skip
+        _update_trial(weights, memory, index, learners[j], alpha, gamma, opts)
 
 
 def options(
@@ -512,6 +451,6 @@ def options(
         scale = np.ones((n_trials, n_nodes), np.float32)
     if target_every < 1:
         raise ValueError(f"target_every must be >= 1, got {target_every}")
-    scratch = np.zeros((n_trials, 2, n_feat), np.float32)
+    scratch = np.zeros((n_trials, 2, n_feat), np.float32)  # decoded rows, features
     return (plain, target_weights, updates, int(target_every), center, scale, bool(bias),
             MAX_FROM[max_from], bool(nlms), float(nlms_eps), scratch)  # fmt: skip

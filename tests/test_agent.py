@@ -16,6 +16,8 @@ from labrl.update_kernel import (
     sequential_update_many,
 )
 
+SCRATCH = np.zeros((2, 600), np.float32)  # the kernels' decoded rows (unused for float32)
+
 
 def memory_with(rng, size=500, n=600, n_actions=2, p_term=0.1):
     m = ReplayMemory(size, n)
@@ -51,13 +53,12 @@ def test_compiled_sequential_update_equals_plain_sequential(n_actions):
     args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
     ref = reference_sequential_update(w, *args)
     got = w.copy()
-    sequential_update(got, *args)  # the generic kernel
+    sequential_update(got, m.trial_arrays(), idx, 4e-4, 0.995, SCRATCH)  # the generic kernel
     assert np.abs(got - w).max() > 1e-3  # it did move
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
     got = w.copy()  # the fused 2- and 3-action kernels, as LinearQAgent.learn calls them
-    mem = args[:5]
-    sequential_update_many(got[None], *(a[None] for a in mem), idx[None], np.zeros(1, np.int64),
-                           4e-4, 0.995, options(got[None]))  # fmt: skip
+    sequential_update_many(got[None], m.arrays(), idx[None], np.zeros(1, np.int64), 4e-4, 0.995,
+                           options(got[None]))  # fmt: skip
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-6)
 
 
@@ -66,16 +67,16 @@ def test_sequential_differs_from_one_averaged_step():
     m = memory_with(rng)
     w = initial_weights(rng, 2, 600)
     idx = rng.integers(0, m.size, 256)
-    args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
     seq, mean = w.copy(), w.copy()
-    sequential_update(seq, *args)
-    mean_update(mean, *args, np.zeros_like(w))
+    sequential_update(seq, m.trial_arrays(), idx, 4e-4, 0.995, SCRATCH)
+    mean_update(mean, m.trial_arrays(), idx, 4e-4, 0.995, SCRATCH, np.zeros_like(w))
     # the averaged step: alpha/B sum_j delta_j v_j, all deltas from the same weights
     expected = w.astype(np.float64)
     grad = np.zeros_like(expected)
+    v, v_next = m.v, m.v_next
     for k in idx:
-        target = m.reward[k] + (0 if m.terminated[k] else 0.995 * np.max(w @ m.v_next[k]))
-        grad[m.action[k]] += (target - w[m.action[k]] @ m.v[k]) * m.v[k]
+        target = m.reward[k] + (0 if m.terminated[k] else 0.995 * np.max(w @ v_next[k]))
+        grad[m.action[k]] += (target - w[m.action[k]] @ v[k]) * v[k]
     np.testing.assert_allclose(mean, expected + 4e-4 / 256 * grad, rtol=1e-4, atol=2e-6)
     assert np.abs(seq - mean).max() > 1e-4
 
@@ -90,9 +91,7 @@ def test_terminated_transitions_do_not_bootstrap():
     w[1] = 1.0  # max_a w_a . v' = 40 if bootstrapped
     for k, bootstrap in ((0, 0.0), (1, 40.0)):
         got = w.copy()
-        sequential_update(
-            got, m.v, m.action, m.reward, m.v_next, m.terminated, np.array([k]), 0.1, 0.5
-        )
+        sequential_update(got, m.trial_arrays(), np.array([k]), 0.1, 0.5, SCRATCH)
         delta = -1.0 + 0.5 * bootstrap
         np.testing.assert_allclose(got[0], 0.1 * delta * v)
 
@@ -103,9 +102,7 @@ def test_divergence_is_reported():
     m.add(np.full(n, 1e30, np.float32), 0, 1.0, np.full(n, 1e30, np.float32), False)
     w = np.ones((2, n), np.float32)
     assert all_finite(w)
-    sequential_update(
-        w, m.v, m.action, m.reward, m.v_next, m.terminated, np.zeros(4, np.int64), 1.0, 0.9
-    )
+    sequential_update(w, m.trial_arrays(), np.zeros(4, np.int64), 1.0, 0.9, SCRATCH)
     assert not all_finite(w)
     agent = LinearQAgent(np.ones((2, n), np.float32), 1.0, 0.9, np.random.default_rng(0))
     assert not agent.learn(m, 4)
@@ -162,5 +159,5 @@ def test_readouts_learn_each_trial_as_a_single_readout(update, n_actions):
         assert np.array_equal(group.weights[i], alone[i].weights), i
         assert group.agents[i].weights.base is not None  # a view of the stack: acts as trained
         assert np.array_equal(group.agents[i].weights, group.weights[i])
-    group.memories[1].v[:] = 1e30
+    group.bank.nodes[1] = 1e30
     assert group.learn([0, 1, 2]) == [1]

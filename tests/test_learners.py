@@ -110,8 +110,8 @@ def test_each_option_equals_the_float64_reference(case, n_actions):
     opts = (False, *opts[1:])  # the general kernel even for x = v
     got = w.copy()
     mem = (m.v, m.action, m.reward, m.v_next, m.terminated)
-    sequential_update_many(got[None], *(a[None] for a in mem), idx[None], np.zeros(1, np.int64),
-                           alpha, 0.95, opts)  # fmt: skip
+    sequential_update_many(got[None], m.arrays(), idx[None], np.zeros(1, np.int64), alpha, 0.95,
+                           opts)  # fmt: skip
     ref = reference_update(w, *mem, idx, alpha, 0.95, target_weights=wt, center=f.center,
                            scale=f.scale, bias=f.bias, max_from=case["target"],
                            nlms=case["nlms"], nlms_eps=0.5)  # fmt: skip
@@ -127,12 +127,10 @@ def test_each_option_equals_the_float64_reference(case, n_actions):
 def test_double_q_takes_the_argmax_from_the_live_weights_and_the_value_from_the_target():
     n = 2
     m = ReplayMemory(1, n)
-    m.add(np.zeros(n, np.float32), 0, 0.0, np.ones(n, np.float32), False)
+    # v = e_0, w_0 = 0, r = 0, alpha = gamma = 1: w_0[0] becomes the max term M(x')
+    m.add(np.array([1.0, 0.0], np.float32), 0, 0.0, np.ones(n, np.float32), False)
     w = np.array([[0.0, 0.0], [1.0, 1.0]], np.float32)  # live: action 1 best, Q' = 2
     wt = np.array([[5.0, 5.0], [-1.0, -1.0]], np.float32)  # target: action 0 best, Q' = 10
-    # v = 0: the update moves nothing; read the bootstrap from the reference and the kernel
-    # through a v that picks out the TD error: v = e_0, w_0 = 0, alpha 1 -> w_0[0] = delta
-    m.v[0] = [1.0, 0.0]
     expect = {"live": 2.0, "target": 10.0, "double": -2.0}
     for mode, m_next in expect.items():
         agent = LinearQAgent(w.copy(), 1.0, 1.0, np.random.default_rng(0), target=mode,
