@@ -89,6 +89,9 @@ class ReservoirBackend(abc.ABC):
     #: The run directory, set by the run lifecycle once it exists (None outside a run);
     #: a backend may keep raw records there (awg-osc: traces/).
     run_path: Path | None = None
+    #: The float32 values (ascending) every node state is one of, e.g. an ADC's levels,
+    #: so the replay memory can store codes (labrl.replay); None: continuous.
+    node_levels: np.ndarray | None = None
 
     def __init__(
         self,

@@ -101,6 +101,14 @@ def _elm_kernel(
             out[b, i] = x
 
 
+@njit(cache=True, fastmath=False, nogil=True)
+def _adc_output_levels(adc_levels: int, adc_low: float, adc_high: float, out: np.ndarray) -> None:
+    """Every value the ADC step of :func:`_elm_kernel` can give, as it computes them."""
+    step = (adc_high - adc_low) / adc_levels
+    for q in range(adc_levels + 1):
+        out[q] = q * step + adc_low
+
+
 class SimBackend(ReservoirBackend):
     """No-feedback MZM extreme learning machine with measurement noise (the experiment).
 
@@ -134,6 +142,9 @@ class SimBackend(ReservoirBackend):
         self._noise_row = [self.NOISE_BLOCK if self._noisy else 0] * self.n_trials
         self._noise = np.zeros((self.n_trials, self.n_nodes), dtype=np.float32)
         self._shape = (self.n_trials, self.n_nodes)
+        if self._levels:  # node states are ADC codes: the replay memory may store them
+            self.node_levels = np.empty(self._levels + 1, np.float32)
+            _adc_output_levels(self._levels, settings.adc_low, settings.adc_high, self.node_levels)
 
     def _next_noise(self, trial: int) -> np.ndarray:
         """Noise for trial ``trial``'s next input, (N,): the next row of its block."""
