@@ -355,8 +355,9 @@ def _train(
                 for s in seeds
             ]
         )
+        levels = backend.node_levels if ag.replay_codes else None  # codes where exact
         readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma, ag.update,
-                            ag.memory, ag.batch)  # fmt: skip
+                            ag.memory, ag.batch, node_levels=levels)  # fmt: skip
         trials = []
         for i, (r, env, rd) in enumerate(zip(recipes, envs, run_dirs, strict=True)):
             t = Trial(i, r, seeds[i], env, make_encoder(r, env), readouts.agents[i],
