@@ -16,18 +16,21 @@ if TYPE_CHECKING:
     from labrl.recipe import Recipe
 
 #: Bytes of one stored transition besides the node vectors, as labrl.replay.ReplayBank
-#: stores them: an int64 action, a float32 reward and a bool ``terminated``.
-_TRANSITION_FIELD_BYTES = 8 + 4 + 1
+#: stores them: two int32 node-vector slots, an int64 action, a float32 reward and a
+#: bool ``terminated``.
+_TRANSITION_FIELD_BYTES = 4 + 4 + 8 + 4 + 1
 
 
 def memory_estimate_bytes(recipe: Recipe, trials: int = 1) -> int:
-    """Bytes of the replay memory of ``trials`` trials run together (lockstep groups).
+    """Bytes of the replay memory of ``trials`` trials run together (lockstep groups), as
+    labrl.replay.ReplayBank allocates it with float32 node vectors (codes take less).
 
-    Per transition: v and v_next, two float32 vectors of ``reservoir.nodes``, plus the
-    action, reward and terminated flag; ``agent.memory`` transitions per trial.
+    Per trial: M + 1 + M // 8 + 1 float32 vectors of ``reservoir.nodes`` (each stored
+    once, M = ``agent.memory``) and each transition's fields, plus the level table.
     """
-    per_transition = 2 * recipe.reservoir.nodes * 4 + _TRANSITION_FIELD_BYTES
-    return trials * recipe.agent.memory * per_transition
+    m = recipe.agent.memory
+    slots = m + 1 + m // 8 + 1
+    return trials * (slots * recipe.reservoir.nodes * 4 + m * _TRANSITION_FIELD_BYTES) + 4
 
 
 def available_memory_bytes() -> int | None:

@@ -274,7 +274,7 @@ def test_memory_estimate_is_the_replay_banks_size(monkeypatch):
 
     r = load_recipe(None, ["agent.memory=300", "agent.batch=32", "reservoir.nodes=7"])
     bank = ReplayBank(3, 300, 7)
-    held = sum(a.nbytes for a in (bank.v, bank.v_next, bank.action, bank.reward, bank.terminated))
+    held = bank.nbytes
     assert memory_estimate_bytes(r, trials=3) == held
     monkeypatch.setattr(recipe_module, "available_memory_bytes", lambda: held)
     check_memory(r, trials=3)
