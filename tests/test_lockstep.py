@@ -17,8 +17,10 @@ from labrl.backend import ReservoirBackend
 from labrl.errors import DivergenceError, InputError
 from labrl.loop import make_backend, train, train_trials, trial_recipe
 from labrl.recipe import load_recipe
+from labrl.replay import ReplayBank
 from labrl.runs import RunDirectory
 from labrl.update_kernel import (
+    options,
     sequential_update_2,
     sequential_update_many,
     sequential_update_many_parallel,
@@ -87,12 +89,17 @@ def test_batch_kernel_is_bitwise_the_single_kernel(update_many):
     term = rew < 0
     idx = rng.integers(0, m, (t, 256))
     w = rng.uniform(-0.1, 0.1, (t, 2, n)).astype(np.float32)
+    bank = ReplayBank(t, m, n)
+    mems = bank.memories()
+    for i, k in np.ndindex(t, m):
+        mems[i].add(v[i, k], act[i, k], rew[i, k], vn[i, k], term[i, k])
     many = w.copy()
-    update_many(many, v, act, rew, vn, term, idx, np.array([0, 2]), 4e-4, 0.995)
+    update_many(many, bank.arrays(), idx, np.array([0, 2]), 4e-4, 0.995, options(many))
     for i in range(t):
         one = w[i].copy()
         if i != 1:
-            sequential_update_2(one, v[i], act[i], rew[i], vn[i], term[i], idx[i], 4e-4, 0.995)
+            sequential_update_2(one, mems[i].trial_arrays(), idx[i], 4e-4, 0.995,
+                                np.zeros((2, n), np.float32))  # fmt: skip
         assert np.array_equal(many[i], one), i
 
 
