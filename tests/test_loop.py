@@ -40,8 +40,8 @@ def test_time_limit_is_terminal_only_when_the_recipe_says_so(tmp_path, bootstrap
     # only the time-limit step may be stored as terminal, and only when asked
     assert not memory["terminated"][:5].any()
     assert bool(memory["terminated"][5]) is (not bootstrap_truncated)
-    # the stored next state is the one the next step acted on
-    assert np.array_equal(memory["v_next"][:5], memory["v"][1:6])
+    # the stored next state is the one the next step acted on (one node vector, two uses)
+    assert np.array_equal(memory["next_index"][:5], memory["v_index"][1:6])
 
 
 def test_diverging_weights_stop_the_run_before_the_episode_is_recorded(tmp_path):
