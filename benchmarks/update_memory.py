@@ -72,7 +72,43 @@ def per_trial_update_us(
     return float(np.median(times)), bank.nbytes
 
 
+@numba.njit(cache=True, fastmath=True, nogil=True)
+def _read_rows(memory: tuple, index: np.ndarray) -> float:
+    """What the update reads and nothing else: the sum of each sample's two node rows."""
+    nodes, _, v_index, next_index, _, _, _ = memory
+    acc = np.float32(0.0)
+    for j in range(index.shape[0]):
+        k = index[j]
+        a, b = nodes[v_index[k]], nodes[next_index[k]]
+        for i in range(a.shape[0]):
+            acc += a[i] + b[i]
+    return acc
+
+
+def read_only_us(memory: int, n_nodes: int = 600, repeats: int = 7) -> float:
+    """Median time to read one minibatch's 2 x 256 float32 rows from a full memory, us."""
+    rng = np.random.default_rng(0)
+    arrays = filled_bank(1, memory, n_nodes).arrays()
+    mem = tuple(a[0] if a.ndim > 1 else a for a in arrays)
+    index = [rng.integers(0, memory, 256) for _ in range(20)]
+    _read_rows(mem, index[0])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(400):
+            _read_rows(mem, index[i % 20])
+        times.append((time.perf_counter() - t0) / 400 * 1e6)
+    return float(np.median(times))
+
+
 if __name__ == "__main__":
+    for memory in (8, 300, 4000):
+        us, _ = per_trial_update_us(1, memory)
+        read = read_only_us(memory)
+        print(
+            f"float32      1 trial  x {memory:4d} transitions: {us:6.1f} us/update, of which "
+            f"reading the 512 rows alone {read:6.1f} us ({256 * 2 * 2400 / read / 1e3:.1f} GB/s)"
+        )
     cases = [(t, m, False) for t in (1, 16) for m in (300, 4000)]
     if numba.get_num_threads() > 1:
         cases.append((16, 4000, True))

@@ -109,6 +109,7 @@ class LinearQAgent:
             if target != "live":
                 _opts[1][0] = self.weights
         self._opts, self._row = _opts, _row
+        self._identity = self.features.is_identity
         self._scratch = np.zeros_like(self.weights)
         self._one = np.zeros(1, dtype=np.int64)
 
@@ -124,13 +125,14 @@ class LinearQAgent:
 
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . x(v) for every action."""
-        return self.weights @ self.features.transform(v)
+        return self.weights @ (v if self.features.is_identity else self.features.transform(v))
 
     def act(self, v: np.ndarray, epsilon: float) -> int:
         """Epsilon-greedy action: random with probability epsilon, else argmax_a Q."""
         if epsilon > 0.0 and self.rng.random() < epsilon:
             return int(self.rng.integers(self.n_actions))
-        return int(np.argmax(self.weights @ self.features.transform(v)))
+        x = v if self._identity else self.features.transform(v)
+        return int(np.argmax(self.weights @ x))
 
     def learn(self, memory: ReplayMemory, batch: int) -> bool:
         """One minibatch of Eq. (4) from ``memory``; False if the weights diverged.
@@ -167,6 +169,7 @@ class LinearQAgent:
             self._opts[4][self._row] = c
             self._opts[5][self._row] = s
             self.features = features
+            self._identity = features.is_identity
         if self.target != "live":
             self._opts[1][self._row] = state["target_weights"]
 

@@ -37,16 +37,16 @@ log = logging.getLogger(__name__)
 
 
 @njit(cache=True, nogil=True)
-def _encode(v_bits: np.ndarray, v: np.ndarray, levels: np.ndarray, level_bits: np.ndarray,
-            out: np.ndarray) -> int:  # fmt: skip
+def _encode(v: np.ndarray, levels: np.ndarray, out: np.ndarray) -> int:
     """Codes of ``v`` into ``out`` (levels sorted ascending): -1, or the index of the
     first value that is not bit for bit a level (``out`` then partly written)."""
+    v_bits, level_bits = v.view(np.int32), levels.view(np.int32)
     n_levels = levels.shape[0]
-    lo = levels[0]
-    span = levels[n_levels - 1] - lo
+    lo = np.float64(levels[0])
+    per = (n_levels - 1) / (np.float64(levels[n_levels - 1]) - lo)
     for i in range(v.shape[0]):
         x = v[i]
-        g = (x - lo) / span * (n_levels - 1)  # a guess for an even spacing, then exact search
+        g = (x - lo) * per  # a guess for an even spacing, then exact search
         if not g >= 0.0:  # also NaN
             c = 0
         elif g >= n_levels - 1:
@@ -65,10 +65,20 @@ def _encode(v_bits: np.ndarray, v: np.ndarray, levels: np.ndarray, level_bits: n
 
 @njit(cache=True, nogil=True)
 def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
-    for i in range(a.shape[0]):  # noqa: SIM110 - a loop numba compiles
-        if a[i] != b[i]:
+    """a and b (float32) hold the same bits (NaN equals itself, -0.0 differs from 0.0)."""
+    x, y = a.view(np.int32), b.view(np.int32)
+    for i in range(x.shape[0]):  # noqa: SIM110 - a loop numba compiles
+        if x[i] != y[i]:
             return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def _write(nodes: np.ndarray, slot: int, v: np.ndarray, last: np.ndarray) -> None:
+    """nodes[slot] = v and last[:] = v (float32 storage)."""
+    for i in range(v.shape[0]):
+        nodes[slot, i] = v[i]
+        last[i] = v[i]
 
 
 def code_dtype(levels: np.ndarray | None) -> np.dtype | None:
@@ -179,7 +189,7 @@ class ReplayBank:
     def put(self, row: int, slot: int, v: np.ndarray) -> None:
         """Store node vector ``v`` (float32) in ``slot`` of trial ``row``."""
         if self.codes:
-            bad = _encode(v.view(np.int32), v, self.levels, self.level_bits, self.nodes[row, slot])
+            bad = _encode(v, self.levels, self.nodes[row, slot])
             if bad < 0:
                 return
             value = float(v[bad])
@@ -284,15 +294,18 @@ class ReplayMemory:
         """
         v = np.ascontiguousarray(v, dtype=np.float32)
         v_next = np.ascontiguousarray(v_next, dtype=np.float32)
-        i, n = self.cursor, self.count
-        if self._open and _same_bits(v.view(np.int32), self._last_next.view(np.int32)):
-            vslot = (n - 1) % self.bank.n_chain
+        bank, i, n = self.bank, self.cursor, self.count
+        if self._open and _same_bits(v, self._last_next):
+            vslot = (n - 1) % bank.n_chain
         else:
             vslot = self._start_slot(n)
-            self.bank.put(self.row, vslot, v)
-        nslot = n % self.bank.n_chain
-        self.bank.put(self.row, nslot, v_next)
-        self._last_next[:] = v_next
+            bank.put(self.row, vslot, v)
+        nslot = n % bank.n_chain
+        if bank.codes:
+            bank.put(self.row, nslot, v_next)
+            self._last_next[:] = v_next
+        else:
+            _write(bank.nodes[self.row], nslot, v_next, self._last_next)
         self._open = True
         self.v_index[i] = vslot
         self.next_index[i] = nslot

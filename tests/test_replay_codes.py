@@ -35,7 +35,7 @@ def test_sim_node_states_are_its_levels_and_decode_bit_for_bit():
 
 
 def train(tmp_path, name, overrides):
-    recipe = load_recipe(None, ["run.seed=3", "run.episodes=20", *overrides])
+    recipe = load_recipe(None, ["run.seed=3", "run.episodes=20", *overrides])  # later keys win
     rd = RunDirectory.create(tmp_path, name)
     with loop.make_backend(recipe) as backend:
         loop.train(recipe, backend, rd)
@@ -46,8 +46,8 @@ def train(tmp_path, name, overrides):
 def test_a_run_stored_as_codes_equals_the_float32_run(tmp_path):
     """The same sim run with codes and with float32 storage: the same episodes and weights;
     the codes run's resumable state holds uint8 node vectors and the level table."""
-    codes = train(tmp_path, "codes", [])
-    floats = train(tmp_path, "floats", ["agent.replay_codes=false"])
+    codes = train(tmp_path, "codes", ["agent.replay_storage=codes"])
+    floats = train(tmp_path, "floats", [])
     assert codes[0] == floats[0] and len(codes[0]) == 20
     assert np.array_equal(codes[1], floats[1])
     mem_c, mem_f = codes[2]["memory"], floats[2]["memory"]
@@ -58,3 +58,17 @@ def test_a_run_stored_as_codes_equals_the_float32_run(tmp_path):
         assert np.array_equal(mem_c[key], mem_f[key]), key
     decoded = mem_c["levels"][mem_c["chain_nodes"]]
     assert np.array_equal(decoded.view(np.int32), mem_f["chain_nodes"].view(np.int32))
+
+
+def test_a_lockstep_group_stored_as_codes_equals_each_seed_alone(tmp_path):
+    """Codes in a lockstep bank: every trial's episodes and weights as its float32 run alone."""
+    recipe = load_recipe(None, ["run.episodes=12", "agent.replay_storage=codes"])
+    seeds = [1, 2]
+    dirs = [RunDirectory.create(tmp_path, f"g{s}") for s in seeds]
+    with loop.make_backend(recipe, trial_seeds=seeds) as backend:
+        loop.train_trials([loop.trial_recipe(recipe, s) for s in seeds], backend, dirs)
+    for s, rd in zip(seeds, dirs, strict=True):
+        rows, weights, _ = train(tmp_path, f"a{s}", [f"run.seed={s}", "run.episodes=12"])
+        assert [{k: r[k] for k in COLUMNS} for r in rd.read_episodes()] == rows
+        assert np.array_equal(rd.load_checkpoint()[1], weights)
+        assert state_file.read(rd.state_path)["memory"]["chain_nodes"].dtype == np.uint8
