@@ -167,10 +167,11 @@ class AgentSection(Section):
         "terminal, as gym's single done flag did when the paper was written",
     )
     weight_init: float = Field(0.1, ge=0, description="initial weights uniform in [-w, w]")
-    replay_codes: bool = Field(
-        True,
-        description="store node states as the backend's ADC codes where that is exact "
-        "(sim: uint8, 4x less memory and state; results identical); false: float32",
+    replay_storage: Literal["float32", "codes"] = Field(
+        "float32",
+        description="node states in the replay memory: float32, or codes: the backend's ADC "
+        "codes where exact (sim: uint8, 4x less memory and state, identical results, a "
+        "slower update on CPUs with slow gathers: docs/benchmarks.md)",
     )
 
     @property
