@@ -355,7 +355,7 @@ def _train(
                 for s in seeds
             ]
         )
-        levels = backend.node_levels if ag.replay_codes else None  # codes where exact
+        levels = backend.node_levels if ag.replay_storage == "codes" else None
         readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma, ag.update,
                             ag.memory, ag.batch, node_levels=levels)  # fmt: skip
         trials = []
