@@ -59,8 +59,8 @@ class LinearQAgent:
         target_every: K, minibatches between refreshes of w~ (before minibatch 0, K, 2K...).
         nlms: normalised step alpha / (nlms_eps + ||x||^2).
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
-        target_weights, updates, center, scale: views into a :class:`Readouts`'
-            stacks (it passes them); None: this agent's own.
+        _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
+            None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
 
     def __init__(
@@ -91,12 +91,8 @@ class LinearQAgent:
         self.alpha, self.gamma = alpha, gamma
         self.rng = rng
         self.update_rule = update
-        self.target, self.target_every, self.nlms, self.nlms_eps = (
-            target,
-            target_every,
-            nlms,
-            nlms_eps,
-        )
+        self.target, self.target_every = target, target_every
+        self.nlms, self.nlms_eps = nlms, nlms_eps
         if update == "mean" and (target != "live" or nlms or not self.features.is_identity):
             raise ValueError("update 'mean' supports only the paper's readout and max term")
         if _opts is None:
@@ -139,6 +135,8 @@ class LinearQAgent:
 
         Only for an agent built alone (a :class:`Readouts`' agents learn through it).
         """
+        if self._opts[2].shape[0] != 1:
+            raise RuntimeError("an agent of a Readouts group learns through Readouts.learn")
         index = memory.sample_indices(self.rng, batch)
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
