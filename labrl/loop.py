@@ -146,6 +146,7 @@ class Trial:
             "weights": self.agent.weights,
             "agent_rng": self.agent.rng.bit_generator.state,
             "memory": self.memory.state(),
+            "learner": self.agent.learner_state(),
             "backend": backend.get_state(self.index),
             "mask": self.encoder.mask,
         }
@@ -157,6 +158,7 @@ class Trial:
         self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
         self.agent.weights[:] = state["weights"]
         self.agent.rng.bit_generator.state = state["agent_rng"]
+        self.agent.load_learner_state(state.get("learner"))
         self.memory.load_state(state["memory"])
         backend.set_state(state["backend"], self.index)
 
@@ -353,8 +355,9 @@ def _train(
                 for s in seeds
             ]
         )
+        levels = backend.node_levels if ag.replay_storage == "codes" else None
         readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma, ag.update,
-                            ag.memory, ag.batch)  # fmt: skip
+                            ag.memory, ag.batch, node_levels=levels)  # fmt: skip
         trials = []
         for i, (r, env, rd) in enumerate(zip(recipes, envs, run_dirs, strict=True)):
             t = Trial(i, r, seeds[i], env, make_encoder(r, env), readouts.agents[i],
