@@ -32,6 +32,14 @@ from labrl.agent import LinearQAgent, Readouts, epsilon_at, initial_weights
 from labrl.backend import ReservoirBackend, get_backend, too_many_trials
 from labrl.encoding import InputEncoder, make_mask, observation_bounds
 from labrl.errors import DivergenceError, InputError
+from labrl.readout import (
+    PROBE_STREAM,
+    NodeCenter,
+    load_center,
+    measure_centers,
+    probe_inputs,
+    save_center,
+)
 from labrl.recipe import Recipe, validate_recipe
 from labrl.replay import ReplayMemory
 from labrl.runs import EPISODE_COLUMNS, RunDirectory, moving_average, summarise
@@ -59,6 +67,10 @@ class Seeds:
 
     def backend(self) -> np.random.Generator:
         return self.generator(2)
+
+    def probes(self) -> np.random.Generator:
+        """The random states whose responses give the readout's centre (labrl.readout)."""
+        return self.generator(PROBE_STREAM)
 
     def mask_seed(self) -> int:
         """Seed of the input mask when ``reservoir.mask_seed`` is null (a mask per run seed)."""
@@ -103,14 +115,64 @@ def trial_recipe(recipe: Recipe, seed: int) -> Recipe:
     return validate_recipe(data, recipe.source)
 
 
+def n_features(recipe: Recipe, n_nodes: int) -> int:
+    """Length of what the readout sees: N node states, plus the constant 1 unless ``paper``."""
+    return n_nodes if recipe.agent.readout == "paper" else n_nodes + 1
+
+
 def make_learner(
     recipe: Recipe, seeds: Seeds, n_actions: int, n_nodes: int
 ) -> tuple[LinearQAgent, ReplayMemory]:
-    """The readout (initial weights from the seeds) and an empty replay memory for a trial."""
+    """The readout (initial weights from the seeds) and an empty replay memory for a trial.
+
+    ``n_nodes`` is N; the readout and the memory hold ``n_features(recipe, N)`` per state.
+    """
     ag = recipe.agent
-    weights = initial_weights(seeds.weights(), n_actions, n_nodes, ag.weight_init)
+    n = n_features(recipe, n_nodes)
+    weights = initial_weights(seeds.weights(), n_actions, n, ag.weight_init)
     agent = LinearQAgent(weights, ag.alpha, ag.gamma, seeds.agent(), ag.update)
-    return agent, ReplayMemory(ag.memory, n_nodes)
+    return agent, ReplayMemory(ag.memory, n)
+
+
+def readout_centers(
+    recipes: list[Recipe],
+    backend: ReservoirBackend,
+    encoders: list[InputEncoder],
+    run_dirs: list[RunDirectory],
+    states: list[dict[str, Any] | None],
+) -> list[NodeCenter | None]:
+    """Each trial's readout centre c: from its resumable state, else its run directory's
+    ``readout.npz``, else measured now (``labrl.readout``) and written there.
+
+    A run keeps the c it started with: it is measured once per run directory, never again.
+    """
+    readout = recipes[0].agent.readout
+    if readout == "paper":
+        return [None] * len(recipes)
+    found: list[NodeCenter | None] = []
+    for rd, state in zip(run_dirs, states, strict=True):
+        if state is not None and "readout" in state:
+            found.append(NodeCenter.from_state(state["readout"], str(rd.state_path)))
+        else:
+            found.append(load_center(rd.path))
+    for rd, c in zip(run_dirs, found, strict=True):
+        if c is not None and c.readout != readout:
+            raise InputError(
+                f"{rd.path}: the run's readout centre is {c.readout!r}, the recipe asks {readout!r}"
+            )
+    if any(c is None for c in found):
+        res = recipes[0].reservoir
+        inputs = [
+            probe_inputs(e.mask, res.input_scale, res.input_bias, Seeds(r.run.seed).probes(),
+                         r.agent.readout_probes)
+            for r, e in zip(recipes, encoders, strict=True)
+        ]  # fmt: skip
+        measured = measure_centers(backend, inputs, readout)
+        for i, rd in enumerate(run_dirs):
+            if found[i] is None:
+                found[i] = measured[i]
+                save_center(rd.path, measured[i])
+    return found
 
 
 @dataclass(eq=False)
@@ -126,6 +188,7 @@ class Trial:
     memory: ReplayMemory | None  # None: frozen weights
     run_dir: RunDirectory
     episodes: int  # the trial ends after this many episodes
+    center: NodeCenter | None = None  # None: the paper's readout on raw node states
     episode: int = 0  # episodes done
     total_steps: int = 0
     status: str = "running"  # then "completed" or "diverged"
@@ -148,6 +211,7 @@ class Trial:
             "memory": self.memory.state(),
             "backend": backend.get_state(self.index),
             "mask": self.encoder.mask,
+            **({} if self.center is None else {"readout": self.center.state()}),
         }
 
     def restore(self, state: dict[str, Any], backend: ReservoirBackend) -> None:
@@ -196,7 +260,9 @@ def _play(
     learn_start, bootstrap_truncated = ag.learning_starts, ag.bootstrap_truncated
     n_trials, n_nodes = backend.n_trials, backend.n_nodes
     U = np.zeros((n_trials, n_nodes))  # each trial's masked input, Eq. (1)
-    V = np.zeros((n_trials, n_nodes), dtype=np.float32)  # each trial's node states v_n
+    # what each trial's readout sees of v_n: v_n itself, or (v_n - c) * s and a 1
+    V = np.zeros((n_trials, n_features(recipe, n_nodes)), dtype=np.float32)
+    centered = [t for t in trials if t.center is not None]
     running = [t for t in trials if t.status == "running"]
     # the trials the backend steps (None: all); finished trials are left out
     active = None if len(running) == n_trials else [t.index for t in running]
@@ -228,6 +294,10 @@ def _play(
         # -- the reservoir's answer for every trial, Eq. (1)-(2); float32 from here on
         # (the replay memory's and the readout's type) whatever the backend returns
         V_next = np.asarray(backend.respond_batch(U, active), dtype=np.float32)
+        if centered:
+            V_raw, V_next = V_next, np.empty_like(V)
+            for t in centered:
+                V_next[t.index] = t.center.transform(V_raw[t.index])
         # -- store the transition; Eq. (4) for the trials with enough stored
         stopped = False
         if readouts is not None:
@@ -347,19 +417,20 @@ def _train(
     envs = [make_env(r) for r in recipes]
     try:
         n_actions = int(envs[0].action_space.n)
-        weights = np.stack(
-            [
-                initial_weights(s.weights(), n_actions, backend.n_nodes, ag.weight_init)
-                for s in seeds
-            ]
-        )
+        n = n_features(recipes[0], backend.n_nodes)
+        weights = np.stack([initial_weights(s.weights(), n_actions, n, ag.weight_init)
+                            for s in seeds])  # fmt: skip
         readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma, ag.update,
                             ag.memory, ag.batch)  # fmt: skip
+        encoders = [make_encoder(r, env) for r, env in zip(recipes, envs, strict=True)]
+        states = [rd.load_state() if resume else None for rd in run_dirs]
+        # before any trial is restored: the probe leaves each trial's backend state as found
+        centers = readout_centers(recipes, backend, encoders, run_dirs, states)
         trials = []
         for i, (r, env, rd) in enumerate(zip(recipes, envs, run_dirs, strict=True)):
-            t = Trial(i, r, seeds[i], env, make_encoder(r, env), readouts.agents[i],
-                      readouts.memories[i], rd, r.run.episodes)  # fmt: skip
-            if resume and (state := rd.load_state()) is not None:
+            t = Trial(i, r, seeds[i], env, encoders[i], readouts.agents[i],
+                      readouts.memories[i], rd, r.run.episodes, center=centers[i])  # fmt: skip
+            if (state := states[i]) is not None:
                 t.restore(state, backend)
             rd.truncate_episodes(t.episode)
             if t.episode >= t.episodes:
@@ -404,20 +475,39 @@ def evaluate(
     episodes: int,
     epsilon: float | None = None,
     on_episode: EpisodeCallback | None = None,
+    center: NodeCenter | None = None,
 ) -> dict[str, Any]:
-    """Play ``episodes`` episodes with frozen ``weights`` (no updates; Fig. 4c)."""
+    """Play ``episodes`` episodes with frozen ``weights`` (no updates; Fig. 4c).
+
+    ``center``: the trained run's readout centre (its ``readout.npz``), needed
+    unless the recipe's readout is ``paper``; it is copied into ``run_dir``.
+    """
+    readout = recipe.agent.readout
+    if (readout == "paper") != (center is None) or (center and center.readout != readout):
+        have = "none" if center is None else repr(center.readout)
+        raise InputError(
+            f"evaluate: the recipe's agent.readout is {readout!r}, the run's readout centre is "
+            f"{have} (readout.npz in the run directory)"
+        )
     env = make_env(recipe)
     try:
         seeds = Seeds(recipe.run.seed)
-        expected = (int(env.action_space.n), backend.n_nodes)
+        expected = (int(env.action_space.n), n_features(recipe, backend.n_nodes))
         if weights.shape != expected:
             raise InputError(
                 f"checkpoint weights have shape {weights.shape}, the task and reservoir need "
                 f"{expected}"
             )
+        if center is not None and center.center.size != backend.n_nodes:
+            raise InputError(
+                f"the run's readout centre has {center.center.size} nodes, the reservoir "
+                f"{backend.n_nodes}"
+            )
+        if center is not None:
+            save_center(run_dir.path, center)
         agent = LinearQAgent(weights.copy(), recipe.agent.alpha, recipe.agent.gamma, seeds.agent())
         trial = Trial(0, recipe, seeds, env, make_encoder(recipe, env), agent, None, run_dir,
-                      episodes)  # fmt: skip
+                      episodes, center=center)  # fmt: skip
         eps = recipe.agent.eval_epsilon if epsilon is None else epsilon
         report = None if on_episode is None else (lambda t, row: on_episode(row))
         _play([trial], backend, None, report, epsilon=eps)
@@ -453,6 +543,8 @@ __all__ = [
     "make_backend",
     "make_encoder",
     "make_learner",
+    "n_features",
+    "readout_centers",
     "summary_of",
     "train",
     "train_trials",

@@ -152,6 +152,15 @@ class AgentSection(Section):
     learn_start: int | None = Field(
         None, ge=1, description="transitions stored before learning starts (default: batch)"
     )
+    readout: Literal["paper", "centered", "standardized"] = Field(
+        "paper",
+        description="what Eq. (3)-(4) see: paper: the raw node states v; centered: v - c and a "
+        "constant 1, c each node's mean over readout_probes responses to random inputs, measured "
+        "at the run's start; standardized: (v - c) / sigma and a constant 1 (labrl/readout.py)",
+    )
+    readout_probes: int = Field(
+        256, ge=2, le=100_000, description="random inputs whose responses give c (and sigma)"
+    )
     update: Literal["sequential", "mean"] = Field(
         "sequential",
         description="sequential: Eq. (4) per sample, as the weights stand; mean: one averaged",
