@@ -263,13 +263,20 @@ def eval_(
 ) -> None:
     """Play frozen readout weights of a run (no learning; the paper's Fig. 4c)."""
     from labrl.loop import evaluate
+    from labrl.readout import load_center
 
     source = RunDirectory.open(run_dir)
     rec = load_recipe(source.recipe_path, _overrides(set_, backend, None, None))
     ep, weights = source.load_checkpoint(checkpoint)
+    center = load_center(source.path)  # the run's readout centre, never measured again
+    if center is None and rec.agent.readout != "paper":
+        raise InputError(
+            f"{source.path}: agent.readout is {rec.agent.readout!r} but the run has no "
+            "readout.npz (its measured centre)"
+        )
 
     def body(be: ReservoirBackend, rd: RunDirectory, progress: EpisodeProgress) -> dict:
-        return evaluate(rec, be, weights, rd, episodes, epsilon, on_episode=progress)
+        return evaluate(rec, be, weights, rd, episodes, epsilon, progress, center)
 
     meta = {"evaluates": str(source.path), "checkpoint_episode": ep, "frozen_weights": True}
     code = execute(rec, out, quiet, body, name=f"{rec.name}-eval-ep{ep}", meta=meta, total=episodes)
