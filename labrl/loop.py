@@ -115,23 +115,44 @@ def trial_recipe(recipe: Recipe, seed: int) -> Recipe:
     return validate_recipe(data, recipe.source)
 
 
+#: agent.update -> the kernel's update rule and where Eq. (4)'s max term takes its weights
+UPDATE_RULE = {"sequential": "sequential", "mean": "mean", "target": "sequential",
+               "double": "sequential"}  # fmt: skip
+MAX_TERM = {"sequential": "live", "mean": "live", "target": "target", "double": "double"}
+
+
 def n_features(recipe: Recipe, n_nodes: int) -> int:
     """Length of what the readout sees: N node states, plus the constant 1 unless ``paper``."""
     return n_nodes if recipe.agent.readout == "paper" else n_nodes + 1
 
 
 def make_learner(
-    recipe: Recipe, seeds: Seeds, n_actions: int, n_nodes: int
+    recipe: Recipe, seeds: Seeds, n_actions: int, n_nodes: int, center: NodeCenter | None = None
 ) -> tuple[LinearQAgent, ReplayMemory]:
     """The readout (initial weights from the seeds) and an empty replay memory for a trial.
 
-    ``n_nodes`` is N; the readout and the memory hold ``n_features(recipe, N)`` per state.
+    ``n_nodes`` is N; the memory holds node states v (N,), the readout
+    ``n_features(recipe, N)`` weights per action over x(v) (``center``'s features).
     """
     ag = recipe.agent
     n = n_features(recipe, n_nodes)
     weights = initial_weights(seeds.weights(), n_actions, n, ag.weight_init)
-    agent = LinearQAgent(weights, ag.alpha, ag.gamma, seeds.agent(), ag.update)
-    return agent, ReplayMemory(ag.memory, n)
+    features = None if center is None else center.features()
+    agent = LinearQAgent(weights, ag.alpha, ag.gamma, seeds.agent(), UPDATE_RULE[ag.update],
+                         features,
+                         **learner_options(recipe))  # fmt: skip
+    return agent, ReplayMemory(ag.memory, n_nodes)
+
+
+def learner_options(recipe: Recipe) -> dict[str, Any]:
+    """The Eq. (4) variant of ``agent.update`` and ``agent.nlms`` as the agent's keywords."""
+    ag = recipe.agent
+    return {
+        "target": MAX_TERM[ag.update],
+        "target_every": ag.target_every,
+        "nlms": ag.nlms,
+        "nlms_eps": ag.nlms_eps,
+    }
 
 
 def readout_centers(
@@ -262,9 +283,7 @@ def _play(
     learn_start, bootstrap_truncated = ag.learning_starts, ag.bootstrap_truncated
     n_trials, n_nodes = backend.n_trials, backend.n_nodes
     U = np.zeros((n_trials, n_nodes))  # each trial's masked input, Eq. (1)
-    # what each trial's readout sees of v_n: v_n itself, or (v_n - c) * s and a 1
-    V = np.zeros((n_trials, n_features(recipe, n_nodes)), dtype=np.float32)
-    centered = [t for t in trials if t.center is not None]
+    V = np.zeros((n_trials, n_nodes), dtype=np.float32)
     running = [t for t in trials if t.status == "running"]
     # the trials the backend steps (None: all); finished trials are left out
     active = None if len(running) == n_trials else [t.index for t in running]
@@ -296,10 +315,6 @@ def _play(
         # -- the reservoir's answer for every trial, Eq. (1)-(2); float32 from here on
         # (the replay memory's and the readout's type) whatever the backend returns
         V_next = np.asarray(backend.respond_batch(U, active), dtype=np.float32)
-        if centered:
-            V_raw, V_next = V_next, np.empty_like(V)
-            for t in centered:
-                V_next[t.index] = t.center.transform(V_raw[t.index])
         # -- store the transition; Eq. (4) for the trials with enough stored
         stopped = False
         if readouts is not None:
@@ -422,12 +437,14 @@ def _train(
         n = n_features(recipes[0], backend.n_nodes)
         weights = np.stack([initial_weights(s.weights(), n_actions, n, ag.weight_init)
                             for s in seeds])  # fmt: skip
-        readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma, ag.update,
-                            ag.memory, ag.batch)  # fmt: skip
         encoders = [make_encoder(r, env) for r, env in zip(recipes, envs, strict=True)]
         states = [rd.load_state() if resume else None for rd in run_dirs]
         # before any trial is restored: the probe leaves each trial's backend state as found
         centers = readout_centers(recipes, backend, encoders, run_dirs, states)
+        features = None if centers[0] is None else [c.features() for c in centers]
+        readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma,
+                            UPDATE_RULE[ag.update], ag.memory, ag.batch, features,
+                            **learner_options(recipes[0]))  # fmt: skip
         trials = []
         for i, (r, env, rd) in enumerate(zip(recipes, envs, run_dirs, strict=True)):
             t = Trial(i, r, seeds[i], env, encoders[i], readouts.agents[i],
@@ -507,7 +524,9 @@ def evaluate(
             )
         if center is not None:
             save_center(run_dir.path, center)
-        agent = LinearQAgent(weights.copy(), recipe.agent.alpha, recipe.agent.gamma, seeds.agent())
+        features = None if center is None else center.features()
+        agent = LinearQAgent(weights.copy(), recipe.agent.alpha, recipe.agent.gamma, seeds.agent(),
+                             features=features)  # fmt: skip
         trial = Trial(0, recipe, seeds, env, make_encoder(recipe, env), agent, None, run_dir,
                       episodes, center=center)  # fmt: skip
         eps = recipe.agent.eval_epsilon if epsilon is None else epsilon

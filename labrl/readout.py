@@ -31,6 +31,7 @@ import numpy as np
 
 from labrl.backend import ReservoirBackend
 from labrl.errors import InputError
+from labrl.features import NodeFeatures
 from labrl.runs import atomic_write
 
 READOUT_FILE = "readout.npz"
@@ -62,12 +63,18 @@ class NodeCenter:
         """Length of x: N node states and the constant 1."""
         return self.center.size + 1
 
+    def features(self) -> NodeFeatures:
+        """The feature map the readout and the compiled Eq. (4) apply: x = ((v - c) * s, 1)."""
+        scale = None if self.readout == "centered" else self.scale
+        return NodeFeatures(center=self.center, scale=scale, bias=True)
+
     def transform(self, v: np.ndarray) -> np.ndarray:
-        """x = ((v - c) * s, 1) for node states (..., N) -> (..., N + 1), float32."""
-        v = np.asarray(v, dtype=np.float64)
-        x = (v - self.center) * self.scale
-        ones = np.ones((*x.shape[:-1], 1))
-        return np.concatenate([x, ones], axis=-1).astype(np.float32)
+        """x for node states (..., N) -> (..., N + 1), float32, as :meth:`features` computes."""
+        f = self.features()
+        v = np.asarray(v, dtype=np.float32)
+        return np.stack([f.transform(row) for row in v.reshape(-1, v.shape[-1])]).reshape(
+            *v.shape[:-1], v.shape[-1] + 1
+        )
 
     def state(self) -> dict[str, object]:
         """For the resumable state and ``readout.npz``."""

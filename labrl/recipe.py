@@ -161,10 +161,21 @@ class AgentSection(Section):
     readout_probes: int = Field(
         256, ge=2, le=100_000, description="random inputs whose responses give c (and sigma)"
     )
-    update: Literal["sequential", "mean"] = Field(
+    update: Literal["sequential", "mean", "target", "double"] = Field(
         "sequential",
-        description="sequential: Eq. (4) per sample, as the weights stand; mean: one averaged",
+        description="sequential: Eq. (4) per sample, as the weights stand (the paper's); mean: "
+        "one averaged step per minibatch; target: Eq. (4) per sample with the max term from "
+        "target weights copied every target_every minibatches; double: Double Q, the argmax by "
+        "the live weights, its value by the target weights",
     )
+    target_every: int = Field(
+        100, ge=1, le=10_000_000, description="minibatches between target-weight refreshes, K"
+    )
+    nlms: bool = Field(
+        False,
+        description="normalised step: alpha / (nlms_eps + ||x||^2) instead of alpha (NLMS)",
+    )
+    nlms_eps: float = Field(1.0, gt=0, description="NLMS regulariser, units of ||x||^2")
     epsilon_min: float = Field(0.01, ge=0, le=1, description="eps0 of the epsilon schedule")
     epsilon_decay: float = Field(
         0.04, ge=0, description="k_eps: eps = eps0 + (1-eps0) exp(-k n_ep)"
@@ -186,6 +197,8 @@ class AgentSection(Section):
     def _batch_fits(self) -> AgentSection:
         if self.batch > self.memory:
             raise ValueError(f"batch ({self.batch}) must not exceed memory ({self.memory})")
+        if self.update == "mean" and (self.readout != "paper" or self.nlms):
+            raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
         return self
 
 
