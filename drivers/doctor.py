@@ -17,7 +17,10 @@ With the recipe's ``backend.awg_osc`` instruments and settings, in order:
    independence for the recipe's B: changing one trial's input moves the
    others by less than the measurement noise;
 7. the time of each operation (upload, arm, trigger, capture, fetch,
-   extract) at B = 1 and at the recipe's B.
+   extract) at B = 1 and at the recipe's B;
+8. the readout centre c of ``agent.readout: centered`` (labrl/readout.py):
+   each node's mean over ``agent.readout_probes`` responses to random
+   inputs, B of them per round trip.
 
 It prints one line per check (PASS, FAIL or SKIP when an earlier failure
 leaves nothing to check) with what was measured, and for each failure what
@@ -98,6 +101,7 @@ class Doctor:
             "step response",
             f"segment independence B={self.trials}",
             "operation times",
+            "readout centre",
         ]
         b = self.backend
         try:
@@ -116,6 +120,7 @@ class Doctor:
                 self._step_response,
                 self._independence,
                 self._times,
+                self._readout_center,
             ]
             for i, step in enumerate(steps):
                 if not step():
@@ -342,6 +347,37 @@ class Doctor:
             + f" ms; step {many['step_ms']:.1f} ms, {many['step_ms'] / B:.2f} ms per trial"
         )
         return True
+
+    def _readout_center(self) -> bool:
+        """c over the recipe's probes (labrl.readout.probe_inputs), B probes per round trip."""
+        from labrl.loop import Seeds, make_encoder
+        from labrl.readout import probe_inputs
+        from labrl.task import make_env
+
+        b, B, rec = self.backend, self.trials, self.recipe
+        env = make_env(rec)
+        try:
+            mask = make_encoder(rec, env).mask
+        finally:
+            env.close()
+        n = rec.agent.readout_probes
+        res = rec.reservoir
+        U = probe_inputs(mask, res.input_scale, res.input_bias, Seeds(rec.run.seed).probes(), n)
+        b.ensure_capacity(B)
+        trips = -(-n // B)
+        chunks = np.zeros((trips * B, b.n_nodes))
+        chunks[:n] = U
+        R = np.concatenate([b.respond_batch(chunks[k * B : (k + 1) * B]) for k in range(trips)])
+        R = R[:n]
+        center, spread = R.mean(axis=0), R.std(axis=0)
+        ok = bool(np.all(np.isfinite(center)) and spread.mean() > 0)
+        return self.add(
+            "readout centre",
+            ok,
+            f"{n} probes in {trips} round trips: c {center.mean():.4f} mean over nodes, "
+            f"{center.min():.4f} .. {center.max():.4f}; spread {spread.mean():.4f} mean",
+            "the nodes do not move with the input: check the AWG amplitude and the modulator",
+        )
 
     def _output_off(self) -> None:
         b = self.backend

@@ -53,11 +53,13 @@ def test_a_healthy_bench_passes_every_check(emu):
         "step response",
         "segment independence B=8",
         "operation times",
+        "readout centre",
         "AWG output off",
     ):
         assert checks.get(name) == "PASS", (name, result.output)
     assert re.search(r"B=8: upload [\d.]+, arm [\d.]+.*ms per trial", result.output)
-    assert "all 10 checks passed" in result.output
+    assert re.search(r"256 probes in 32 round trips: c 0\.\d+ mean over nodes", result.output)
+    assert "all 11 checks passed" in result.output
     assert_output_off(emu)
 
 
