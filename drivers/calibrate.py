@@ -39,6 +39,7 @@ from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.calibration_figure import plot_calibration
 from drivers.waveform import find_preamble
 from labrl.errors import Error, InstrumentError
+from labrl.readout import probe_report
 
 log = logging.getLogger(__name__)
 
@@ -172,6 +173,7 @@ def run_calibration(
         backend.delay_samples = cal.delay_samples
         backend._template = backend.layout.preamble_template(backend.transfer)
         check = verify(backend, np.random.default_rng(1))
+        center_line, _ = probe_report(backend, recipe)  # agent.readout: centered's c
     finally:
         backend.close()
     cal.save(out)
@@ -186,6 +188,7 @@ def run_calibration(
     )
     echo(f"PD:     peak {peak * 1e3:.1f} mV, dark {dark * 1e3:.2f} mV, fit rms {rms * 1e3:.2f} mV")
     echo(f"check:  node states vs cos^2 of the intended phase, rms {check:.4f}")
+    echo(f"readout: centre c of the recipe's probes, {center_line}")
     if abs(drift) > bias_tolerance_rad:
         msg = (
             f"warning: the MZM bias is {drift:+.3f} rad from quadrature (tolerance "

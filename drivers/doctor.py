@@ -349,33 +349,15 @@ class Doctor:
         return True
 
     def _readout_center(self) -> bool:
-        """c over the recipe's probes (labrl.readout.probe_inputs), B probes per round trip."""
-        from labrl.loop import Seeds, make_encoder
-        from labrl.readout import probe_inputs
-        from labrl.task import make_env
+        """c over the recipe's probes (labrl.readout), B probes per round trip."""
+        from labrl.readout import probe_report
 
-        b, B, rec = self.backend, self.trials, self.recipe
-        env = make_env(rec)
-        try:
-            mask = make_encoder(rec, env).mask
-        finally:
-            env.close()
-        n = rec.agent.readout_probes
-        res = rec.reservoir
-        U = probe_inputs(mask, res.input_scale, res.input_bias, Seeds(rec.run.seed).probes(), n)
-        b.ensure_capacity(B)
-        trips = -(-n // B)
-        chunks = np.zeros((trips * B, b.n_nodes))
-        chunks[:n] = U
-        R = np.concatenate([b.respond_batch(chunks[k * B : (k + 1) * B]) for k in range(trips)])
-        R = R[:n]
-        center, spread = R.mean(axis=0), R.std(axis=0)
-        ok = bool(np.all(np.isfinite(center)) and spread.mean() > 0)
+        self.backend.ensure_capacity(self.trials)
+        line, ok = probe_report(self.backend, self.recipe)
         return self.add(
             "readout centre",
             ok,
-            f"{n} probes in {trips} round trips: c {center.mean():.4f} mean over nodes, "
-            f"{center.min():.4f} .. {center.max():.4f}; spread {spread.mean():.4f} mean",
+            line,
             "the nodes do not move with the input: check the AWG amplitude and the modulator",
         )
 

@@ -32,6 +32,7 @@ import numpy as np
 from labrl.backend import ReservoirBackend
 from labrl.errors import InputError
 from labrl.features import NodeFeatures
+from labrl.recipe import Recipe
 from labrl.runs import atomic_write
 
 READOUT_FILE = "readout.npz"
@@ -158,6 +159,38 @@ def measure_centers(
             scale = np.ones(n_nodes)
         out.append(NodeCenter(readout, center, scale, spread, n_probe))
     return out
+
+
+def probe_report(backend: ReservoirBackend, recipe: Recipe) -> tuple[str, bool]:
+    """One line on the recipe's readout centre, measured through ``backend`` (open), and
+    whether the nodes move: ``readout_probes`` probes, ``backend.n_trials`` per
+    ``respond_batch`` (one round trip on an instrument), the recipe's mask, mu and b.
+
+    For ``labrl doctor`` and ``labrl calibrate``: the bench's c, not any run's.
+    """
+    from labrl.loop import Seeds, make_encoder  # the loop imports this module
+    from labrl.task import make_env
+
+    env = make_env(recipe)
+    try:
+        mask = make_encoder(recipe, env).mask
+    finally:
+        env.close()
+    n, res, B = recipe.agent.readout_probes, recipe.reservoir, backend.n_trials
+    U = probe_inputs(mask, res.input_scale, res.input_bias, Seeds(recipe.run.seed).probes(), n)
+    trips = -(-n // B)
+    padded = np.zeros((trips * B, backend.n_nodes))
+    padded[:n] = U
+    R = np.concatenate(
+        [np.asarray(backend.respond_batch(padded[k * B : (k + 1) * B])) for k in range(trips)]
+    )[:n]
+    center, spread = R.mean(axis=0), R.std(axis=0)
+    ok = bool(np.all(np.isfinite(center)) and spread.mean() > 0)
+    line = (
+        f"{n} probes in {trips} round trips: c {center.mean():.4f} mean over nodes, "
+        f"{center.min():.4f} .. {center.max():.4f}; spread {spread.mean():.4f} mean"
+    )
+    return line, ok
 
 
 def save_center(run_path: Path, center: NodeCenter) -> None:

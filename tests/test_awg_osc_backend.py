@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import time
 from pathlib import Path
 
@@ -341,6 +342,9 @@ def test_labrl_calibrate_command_writes_the_file(tmp_path):
         assert result.exit_code == 0, result.output
         assert "V_pi 4.0" in result.output and f"wrote {out}" in result.output
         assert "warning" not in result.output  # the emulator's MZM sits at quadrature
+        # the readout centre of agent.readout: centered, one probe per round trip (B = 1)
+        centre = re.search(r"256 probes in 256 round trips: c (0\.\d+) mean", result.output)
+        assert centre and 0.3 < float(centre.group(1)) < 0.7, result.output
         data = json.loads(out.read_text())
         assert data["version"] == 1 and data["v_pi_v"] == pytest.approx(4.0, rel=0.03)
         assert not emu.awg.channels[1].output
