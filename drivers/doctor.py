@@ -353,7 +353,7 @@ class Doctor:
         from labrl.readout import probe_report
 
         self.backend.ensure_capacity(self.trials)
-        line, ok = probe_report(self.backend, self.recipe)
+        line, ok = probe_report(self.backend, self.recipe, self.trials)
         return self.add(
             "readout centre",
             ok,

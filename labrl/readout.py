@@ -161,10 +161,13 @@ def measure_centers(
     return out
 
 
-def probe_report(backend: ReservoirBackend, recipe: Recipe) -> tuple[str, bool]:
+def probe_report(
+    backend: ReservoirBackend, recipe: Recipe, per_call: int | None = None
+) -> tuple[str, bool]:
     """One line on the recipe's readout centre, measured through ``backend`` (open), and
-    whether the nodes move: ``readout_probes`` probes, ``backend.n_trials`` per
-    ``respond_batch`` (one round trip on an instrument), the recipe's mask, mu and b.
+    whether the nodes move: ``readout_probes`` probes, ``per_call`` (default
+    ``backend.n_trials``) rows per ``respond_batch`` (one round trip on an
+    instrument), the recipe's mask, mu and b.
 
     For ``labrl doctor`` and ``labrl calibrate``: the bench's c, not any run's.
     """
@@ -176,7 +179,7 @@ def probe_report(backend: ReservoirBackend, recipe: Recipe) -> tuple[str, bool]:
         mask = make_encoder(recipe, env).mask
     finally:
         env.close()
-    n, res, B = recipe.agent.readout_probes, recipe.reservoir, backend.n_trials
+    n, res, B = recipe.agent.readout_probes, recipe.reservoir, per_call or backend.n_trials
     U = probe_inputs(mask, res.input_scale, res.input_bias, Seeds(recipe.run.seed).probes(), n)
     trips = -(-n // B)
     padded = np.zeros((trips * B, backend.n_nodes))
