@@ -163,3 +163,31 @@ def test_bad_readout_keys_exit_2_naming_the_key(tmp_path, item, key):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and key in lines[0]
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("update", ["target", "double"])
+def test_learner_recipe_values_reach_the_kernel_and_the_state(tmp_path, update):
+    recipe = centred_recipe("run.episodes=3", f"agent.update={update}", "agent.target_every=5",
+                            "agent.nlms=true", "agent.alpha=0.05")  # fmt: skip
+    rd = RunDirectory.create(tmp_path, update)
+    with make_backend(recipe) as backend:
+        summary = train(recipe, backend, rd)
+    assert summary["status"] == "completed"
+    state = rd.load_state()
+    learner = state["learner"]
+    # w~ is a copy of the live weights from the last refresh (every 5 minibatches), not w
+    assert learner["updates"] > 5
+    assert learner["target_weights"].shape == state["weights"].shape
+    assert not np.array_equal(learner["target_weights"], state["weights"])
+    agent, _ = loop.make_learner(recipe, Seeds(0), 2, recipe.reservoir.nodes, load_center(rd.path))
+    assert (agent.target, agent.target_every, agent.nlms) == (update, 5, True)
+
+
+def test_the_averaged_step_refuses_a_centred_readout(tmp_path):
+    out = tmp_path / "runs"
+    proc = run_labrl("run", "--set", "agent.update=mean", "--set", "agent.readout=centered",
+                     "--episodes", "1", "--out", str(out))  # fmt: skip
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "agent" in lines[0] and "mean" in lines[0]
+    assert not out.exists() or not any(out.iterdir())
