@@ -188,7 +188,7 @@ def readout_centers(
                          r.agent.readout_probes)
             for r, e in zip(recipes, encoders, strict=True)
         ]  # fmt: skip
-        measured = measure_centers(backend, inputs, readout)
+        measured = measure_centers(backend, inputs, readout, recipes[0].agent.readout_bias)
         for i, rd in enumerate(run_dirs):
             if found[i] is None:
                 found[i] = measured[i]

@@ -43,14 +43,18 @@ PROBE_STREAM = 5
 
 @dataclass(frozen=True)
 class NodeCenter:
-    """What the readout subtracts and multiplies: x_i = (v_i - center_i) * scale_i.
+    """What the readout subtracts and multiplies: x_i = (v_i - center_i) * scale_i, x_N = 1.
 
     Attributes:
         readout: ``centered`` or ``standardized``.
         center: (N,) float64, c, node units (as the backend returns them).
-        scale: (N,) float64, 1 for ``centered``, 1 / sigma_i for ``standardized``.
+        scale: (N,) float64, 1 / beta for ``centered``, 1 / (beta sigma_i) for
+            ``standardized``.
         spread: (N,) float64, sigma_i of the probe responses (recorded either way).
         probes: number of probe responses behind c.
+        bias_value: beta (``agent.readout_bias``; ``norm``: ||c||): the node features are
+            divided by it, so next to them the constant 1 is beta times what it is in
+            x = ((v - c) s, 1).
     """
 
     readout: str
@@ -58,6 +62,7 @@ class NodeCenter:
     scale: np.ndarray
     spread: np.ndarray
     probes: int
+    bias_value: float = 1.0
 
     @property
     def n_features(self) -> int:
@@ -66,8 +71,7 @@ class NodeCenter:
 
     def features(self) -> NodeFeatures:
         """The feature map the readout and the compiled Eq. (4) apply: x = ((v - c) * s, 1)."""
-        scale = None if self.readout == "centered" else self.scale
-        return NodeFeatures(center=self.center, scale=scale, bias=True)
+        return NodeFeatures(center=self.center, scale=self.scale, bias=True)
 
     def transform(self, v: np.ndarray) -> np.ndarray:
         """x for node states (..., N) -> (..., N + 1), float32, as :meth:`features` computes."""
@@ -85,6 +89,7 @@ class NodeCenter:
             "scale": self.scale,
             "spread": self.spread,
             "probes": self.probes,
+            "bias_value": self.bias_value,
         }
 
     @classmethod
@@ -96,12 +101,13 @@ class NodeCenter:
             scale = np.asarray(state["scale"], dtype=np.float64)
             spread = np.asarray(state["spread"], dtype=np.float64)
             probes = int(state["probes"])
+            bias_value = float(state.get("bias_value", 1.0))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{where}: not a readout centre ({exc})") from None
         ok = center.ndim == 1 and scale.shape == center.shape == spread.shape
         if readout not in READOUTS[1:] or not ok or not np.all(np.isfinite(center)):
             raise InputError(f"{where}: not a readout centre (readout {readout!r}, shapes)")
-        return cls(readout, center, scale, spread, probes)
+        return cls(readout, center, scale, spread, probes, bias_value)
 
 
 def probe_inputs(
@@ -124,6 +130,7 @@ def measure_centers(
     backend: ReservoirBackend,
     inputs: list[np.ndarray],
     readout: str,
+    bias: float | str = 1.0,
 ) -> list[NodeCenter]:
     """c (and sigma) of every trial of ``backend`` from its responses to its own ``inputs[i]``.
 
@@ -131,7 +138,8 @@ def measure_centers(
     call per probe for all trials at once (P round trips on an instrument,
     whatever the number of trials). Each trial's backend state is restored
     afterwards, so the probe changes nothing that follows on a simulated
-    backend.
+    backend. ``bias`` is beta (``agent.readout_bias``): a number, or ``norm``
+    for ||c||; the node features are divided by it.
 
     Raises:
         InputError: ``readout`` is not ``centered`` or ``standardized``.
@@ -157,7 +165,8 @@ def measure_centers(
             scale = np.where(spread > 1e-9, 1.0 / np.maximum(spread, 1e-9), 1.0)
         else:
             scale = np.ones(n_nodes)
-        out.append(NodeCenter(readout, center, scale, spread, n_probe))
+        beta = float(np.linalg.norm(center)) if bias == "norm" else float(bias)
+        out.append(NodeCenter(readout, center, scale / beta, spread, n_probe, beta))
     return out
 
 

@@ -31,7 +31,7 @@ import copy
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
@@ -157,6 +157,12 @@ class AgentSection(Section):
         description="what Eq. (3)-(4) see: paper: the raw node states v; centered: v - c and a "
         "constant 1, c each node's mean over readout_probes responses to random inputs, measured "
         "at the run's start; standardized: (v - c) / sigma and a constant 1 (labrl/readout.py)",
+    )
+    readout_bias: Annotated[float, Field(gt=0, allow_inf_nan=False)] | Literal["norm"] = Field(
+        1.0,
+        description="beta, the constant feature's size next to the centred node features: "
+        "x = ((v - c) / beta, 1); norm: beta = ||c||, the size the node mean had in the "
+        "paper's readout (alpha applies to x as it stands)",
     )
     readout_probes: int = Field(
         256, ge=2, le=100_000, description="random inputs whose responses give c (and sigma)"
