@@ -191,3 +191,20 @@ def test_the_averaged_step_refuses_a_centred_readout(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "agent" in lines[0] and "mean" in lines[0]
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_readout_bias_norm_divides_the_centred_nodes_by_the_norm_of_c():
+    recipe = centred_recipe("agent.readout_bias=norm")
+    encoder = make_encoder(recipe, make_env(recipe))
+    res = recipe.reservoir
+    inputs = probe_inputs(encoder.mask, res.input_scale, res.input_bias, Seeds(0).probes(), 32)
+    with make_backend(recipe) as a, make_backend(recipe) as b:
+        (unit,) = measure_centers(a, [inputs], "centered")
+        (norm,) = measure_centers(b, [inputs], "centered", "norm")
+        v = np.asarray(a.respond_batch(inputs[:1]), np.float32)[0]
+    np.testing.assert_array_equal(norm.center, unit.center)  # the same probe, the same c
+    beta = float(np.linalg.norm(unit.center))
+    assert norm.bias_value == pytest.approx(beta) and beta > 1.0  # 600 nodes near 0.5
+    x_unit, x_norm = unit.transform(v), norm.transform(v)
+    np.testing.assert_allclose(x_norm[:-1], x_unit[:-1] / beta, rtol=1e-5, atol=1e-7)
+    assert x_norm[-1] == x_unit[-1] == 1.0
