@@ -1,9 +1,9 @@
 # CartPole-v0 on the simulated no-feedback MZM extreme learning machine (Fig. 3b's
 # reservoir, lab_configs/cartpole_sim.yaml) with the best readout settings measured
-# in REPRODUCTION.md, "Beyond the paper": a replay memory of 20,000 transitions
-# (the paper's 4,000 holds 20 full episodes, so once a run balances for 20 episodes
-# no failure is left to learn from and the readout forgets). Reservoir, reward and
-# Eq. (4) are the paper's.
+# in REPRODUCTION.md, "Beyond the paper" (chosen on seeds 0-9): a replay memory of
+# 60,000 transitions, every step of a 300-episode run (the paper's 4,000 holds 20
+# full episodes, so once a run balances for 20 episodes no failure is left to learn
+# from and the readout forgets). Reservoir, reward and Eq. (4) are the paper's.
 name: cartpole-sim-best
 env:
   id: CartPole-v0
@@ -24,7 +24,7 @@ agent:
   update: sequential
   alpha: 4.0e-4
   gamma: 0.995
-  memory: 20000
+  memory: 60000
   batch: 256
 run:
   episodes: 300
