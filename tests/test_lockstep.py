@@ -107,6 +107,14 @@ MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "ru
         ["run.episodes=12", "agent.update=mean", "agent.alpha=1e-2"],
         MOUNTAINCAR,
         [*MOUNTAINCAR, "agent.bootstrap_truncated=false"],
+        [
+            "run.episodes=12",
+            "agent.readout=centered",
+            "agent.update=double",
+            "agent.nlms=true",
+            "agent.alpha=0.05",
+            "agent.target_every=7",
+        ],
     ],
     ids=[
         "cartpole-2-actions",
@@ -114,6 +122,7 @@ MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "ru
         "cartpole-mean-update",
         "mountaincar-3",
         "mountaincar-time-limit-terminal",
+        "cartpole-centred-double-nlms",
     ],
 )
 def test_train_trials_equals_each_seed_alone(tmp_path, overrides):
