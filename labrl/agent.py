@@ -59,8 +59,8 @@ class LinearQAgent:
         target_every: K, minibatches between refreshes of w~ (before minibatch 0, K, 2K...).
         nlms: normalised step alpha / (nlms_eps + ||x||^2).
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
-        target_weights, updates, center, scale: views into a :class:`Readouts`'
-            stacks (it passes them); None: this agent's own.
+        _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
+            None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
 
     def __init__(
@@ -91,12 +91,8 @@ class LinearQAgent:
         self.alpha, self.gamma = alpha, gamma
         self.rng = rng
         self.update_rule = update
-        self.target, self.target_every, self.nlms, self.nlms_eps = (
-            target,
-            target_every,
-            nlms,
-            nlms_eps,
-        )
+        self.target, self.target_every = target, target_every
+        self.nlms, self.nlms_eps = nlms, nlms_eps
         if update == "mean" and (target != "live" or nlms or not self.features.is_identity):
             raise ValueError("update 'mean' supports only the paper's readout and max term")
         if _opts is None:
@@ -109,6 +105,7 @@ class LinearQAgent:
             if target != "live":
                 _opts[1][0] = self.weights
         self._opts, self._row = _opts, _row
+        self._identity = self.features.is_identity
         self._scratch = np.zeros_like(self.weights)
         self._one = np.zeros(1, dtype=np.int64)
 
@@ -124,32 +121,30 @@ class LinearQAgent:
 
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . x(v) for every action."""
-        return self.weights @ self.features.transform(v)
+        return self.weights @ (v if self.features.is_identity else self.features.transform(v))
 
     def act(self, v: np.ndarray, epsilon: float) -> int:
         """Epsilon-greedy action: random with probability epsilon, else argmax_a Q."""
         if epsilon > 0.0 and self.rng.random() < epsilon:
             return int(self.rng.integers(self.n_actions))
-        return int(np.argmax(self.weights @ self.features.transform(v)))
+        x = v if self._identity else self.features.transform(v)
+        return int(np.argmax(self.weights @ x))
 
     def learn(self, memory: ReplayMemory, batch: int) -> bool:
         """One minibatch of Eq. (4) from ``memory``; False if the weights diverged.
 
         Only for an agent built alone (a :class:`Readouts`' agents learn through it).
         """
+        if self._opts[2].shape[0] != 1:
+            raise RuntimeError("an agent of a Readouts group learns through Readouts.learn")
         index = memory.sample_indices(self.rng, batch)
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
-            sequential_update_many(
-                self.weights[None], memory.v[None], memory.action[None], memory.reward[None],
-                memory.v_next[None], memory.terminated[None], index[None], self._one,
-                self.alpha, self.gamma, self._opts,
-            )  # fmt: skip
+            sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
+                                   self.alpha, self.gamma, self._opts)  # fmt: skip
         else:
-            mean_update(
-                self.weights, memory.v, memory.action, memory.reward, memory.v_next,
-                memory.terminated, index, self.alpha, self.gamma, self._scratch,
-            )  # fmt: skip
+            mean_update(self.weights, memory.trial_arrays(), index, self.alpha, self.gamma,
+                        self._opts[-1][self._row], self._scratch)  # fmt: skip
         return all_finite(self.weights)
 
     def learner_state(self) -> dict[str, Any]:
@@ -172,6 +167,7 @@ class LinearQAgent:
             self._opts[4][self._row] = c
             self._opts[5][self._row] = s
             self.features = features
+            self._identity = features.is_identity
         if self.target != "live":
             self._opts[1][self._row] = state["target_weights"]
 
@@ -195,6 +191,8 @@ class Readouts:
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
         target, target_every, nlms, nlms_eps: as :class:`LinearQAgent`, for every trial.
+        node_levels: the values the backend's node states take (``node_levels``), so the
+            memories store codes (:mod:`labrl.replay`); None: float32.
     """
 
     def __init__(
@@ -211,6 +209,7 @@ class Readouts:
         target_every: int = 1,
         nlms: bool = False,
         nlms_eps: float = 1.0,
+        node_levels: np.ndarray | None = None,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -246,7 +245,7 @@ class Readouts:
             )  # fmt: skip
             for i in range(n_trials)
         ]
-        self.bank = ReplayBank(n_trials, capacity, n_nodes)
+        self.bank = ReplayBank(n_trials, capacity, n_nodes, node_levels)
         self.memories = self.bank.memories()
         self._index = np.zeros((n_trials, batch), dtype=np.int64)
         self._all = np.arange(n_trials, dtype=np.int64)
@@ -268,13 +267,9 @@ class Readouts:
                 self._threads = self._threads or numba.get_num_threads()
                 if self._threads > 1:
                     update = sequential_update_many_parallel
-            update(w, bank.v, bank.action, bank.reward, bank.v_next, bank.terminated, index,
-                   learners, self.alpha, self.gamma, self._opts)  # fmt: skip
+            update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:
-                mean_update(
-                    w[i], bank.v[i], bank.action[i], bank.reward[i], bank.v_next[i],
-                    bank.terminated[i], index[i], self.alpha, self.gamma,
-                    self._scratch,
-                )  # fmt: skip
+                mean_update(w[i], self.memories[i].trial_arrays(), index[i], self.alpha,
+                            self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
         return [i for i in trials if not all_finite(w[i])]

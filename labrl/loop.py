@@ -442,9 +442,10 @@ def _train(
         # before any trial is restored: the probe leaves each trial's backend state as found
         centers = readout_centers(recipes, backend, encoders, run_dirs, states)
         features = None if centers[0] is None else [c.features() for c in centers]
+        levels = backend.node_levels if ag.replay_storage == "codes" else None
         readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma,
                             UPDATE_RULE[ag.update], ag.memory, ag.batch, features,
-                            **learner_options(recipes[0]))  # fmt: skip
+                            **learner_options(recipes[0]), node_levels=levels)  # fmt: skip
         trials = []
         for i, (r, env, rd) in enumerate(zip(recipes, envs, run_dirs, strict=True)):
             t = Trial(i, r, seeds[i], env, encoders[i], readouts.agents[i],
