@@ -17,7 +17,10 @@ With the recipe's ``backend.awg_osc`` instruments and settings, in order:
    independence for the recipe's B: changing one trial's input moves the
    others by less than the measurement noise;
 7. the time of each operation (upload, arm, trigger, capture, fetch,
-   extract) at B = 1 and at the recipe's B.
+   extract) at B = 1 and at the recipe's B;
+8. the readout centre c of ``agent.readout: centered`` (labrl/readout.py):
+   each node's mean over ``agent.readout_probes`` responses to random
+   inputs, B of them per round trip.
 
 It prints one line per check (PASS, FAIL or SKIP when an earlier failure
 leaves nothing to check) with what was measured, and for each failure what
@@ -95,6 +98,7 @@ class Doctor:
             "step response",
             f"segment independence B={self.trials}",
             "operation times",
+            "readout centre",
         ]
         b = self.backend
         try:
@@ -113,6 +117,7 @@ class Doctor:
                 self._step_response,
                 self._independence,
                 self._times,
+                self._readout_center,
             ]
             for i, step in enumerate(steps):
                 if not step():
@@ -339,6 +344,19 @@ class Doctor:
             + f" ms; step {many['step_ms']:.1f} ms, {many['step_ms'] / B:.2f} ms per trial"
         )
         return True
+
+    def _readout_center(self) -> bool:
+        """c over the recipe's probes (labrl.readout), B probes per round trip."""
+        from labrl.readout import probe_report
+
+        self.backend.ensure_capacity(self.trials)
+        line, ok = probe_report(self.backend, self.recipe, self.trials)
+        return self.add(
+            "readout centre",
+            ok,
+            line,
+            "the nodes do not move with the input: check the AWG amplitude and the modulator",
+        )
 
     def _output_off(self) -> None:
         b = self.backend

@@ -31,7 +31,7 @@ import copy
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
@@ -152,10 +152,36 @@ class AgentSection(Section):
     learn_start: int | None = Field(
         None, ge=1, description="transitions stored before learning starts (default: batch)"
     )
-    update: Literal["sequential", "mean"] = Field(
-        "sequential",
-        description="sequential: Eq. (4) per sample, as the weights stand; mean: one averaged",
+    readout: Literal["paper", "centered", "standardized"] = Field(
+        "paper",
+        description="what Eq. (3)-(4) see: paper: the raw node states v; centered: v - c and a "
+        "constant 1, c each node's mean over readout_probes responses to random inputs, measured "
+        "at the run's start; standardized: (v - c) / sigma and a constant 1 (labrl/readout.py)",
     )
+    readout_bias: Annotated[float, Field(gt=0, allow_inf_nan=False)] | Literal["norm"] = Field(
+        1.0,
+        description="beta, the constant feature's size next to the centred node features: "
+        "x = ((v - c) / beta, 1); norm: beta = ||c||, the size the node mean had in the "
+        "paper's readout (alpha applies to x as it stands)",
+    )
+    readout_probes: int = Field(
+        256, ge=2, le=100_000, description="random inputs whose responses give c (and sigma)"
+    )
+    update: Literal["sequential", "mean", "target", "double"] = Field(
+        "sequential",
+        description="sequential: Eq. (4) per sample, as the weights stand (the paper's); mean: "
+        "one averaged step per minibatch; target: Eq. (4) per sample with the max term from "
+        "target weights copied every target_every minibatches; double: Double Q, the argmax by "
+        "the live weights, its value by the target weights",
+    )
+    target_every: int = Field(
+        100, ge=1, le=10_000_000, description="minibatches between target-weight refreshes, K"
+    )
+    nlms: bool = Field(
+        False,
+        description="normalised step: alpha / (nlms_eps + ||x||^2) instead of alpha (NLMS)",
+    )
+    nlms_eps: float = Field(1.0, gt=0, description="NLMS regulariser, units of ||x||^2")
     epsilon_min: float = Field(0.01, ge=0, le=1, description="eps0 of the epsilon schedule")
     epsilon_decay: float = Field(
         0.04, ge=0, description="k_eps: eps = eps0 + (1-eps0) exp(-k n_ep)"
@@ -183,6 +209,8 @@ class AgentSection(Section):
     def _batch_fits(self) -> AgentSection:
         if self.batch > self.memory:
             raise ValueError(f"batch ({self.batch}) must not exceed memory ({self.memory})")
+        if self.update == "mean" and (self.readout != "paper" or self.nlms):
+            raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
         return self
 
 
