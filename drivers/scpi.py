@@ -52,6 +52,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pyvisa
+import pyvisa.util
 from pyvisa import constants as vc
 
 from labrl.errors import InstrumentError
@@ -358,6 +359,16 @@ def is_socket_resource(resource: str) -> bool:
     return resource.strip().upper().endswith("::SOCKET")
 
 
+def session_socket(res: Any) -> socket.socket | None:
+    """The ``socket.socket`` of a pyvisa-py SOCKET session (its ``interface``), else None."""
+    sessions = getattr(res.visalib, "sessions", None)
+    if isinstance(sessions, dict):
+        sock = getattr(sessions.get(res.session), "interface", None)
+        if isinstance(sock, socket.socket):
+            return sock
+    return None
+
+
 def set_tcp_nodelay(res: Any) -> bool:
     """Switch Nagle's algorithm off on a SOCKET session; True if it is off afterwards.
 
@@ -365,12 +376,10 @@ def set_tcp_nodelay(res: Any) -> bool:
     ``interface`` and rejects the VISA attribute, so the option is set on that
     socket; other VISA libraries take ``VI_ATTR_TCPIP_NODELAY``.
     """
-    sessions = getattr(res.visalib, "sessions", None)
-    if isinstance(sessions, dict):
-        sock = getattr(sessions.get(res.session), "interface", None)
-        if isinstance(sock, socket.socket):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            return sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+    sock = session_socket(res)
+    if sock is not None:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
     try:
         res.set_visa_attribute(vc.VI_ATTR_TCPIP_NODELAY, vc.VI_TRUE)
         return True
@@ -379,6 +388,47 @@ def set_tcp_nodelay(res: Any) -> bool:
 
 
 _TRANSPORT_ERRORS = (OSError, pyvisa.errors.Error, ValueError, AttributeError)
+
+#: Longest text before a block's ``#`` (a response header such as ``:CURVE ``).
+_BLOCK_PREFIX_MAX = 256
+
+
+def read_block(res: Any, datatype: str, is_big_endian: bool) -> np.ndarray:
+    """Read one IEEE 488.2 definite-length block reply (and its termination) as an array.
+
+    The body is read in one ``read_bytes`` of its known length with the
+    termination character off: binary data holds ``0x0A`` bytes, and with it
+    on pyvisa-py's socket read returns at each one (hundreds of reads and
+    buffer copies for a 100 kB record). An indefinite block (``#0``) is read
+    up to the termination character.
+    """
+    prefix = b""
+    while (c := res.read_bytes(1)) != b"#":
+        prefix += c
+        if len(prefix) > _BLOCK_PREFIX_MAX or c == b"\n":
+            raise ValueError(f"no block in the reply {prefix[:40]!r}")
+    digits = res.read_bytes(1)
+    if not digits.isdigit():
+        raise ValueError(f"bad block header #{digits!r}")
+    if digits == b"0":
+        body = res.read_raw()
+        body = body[:-1] if body.endswith(b"\n") else body
+    else:
+        size_text = res.read_bytes(int(digits))
+        if not size_text.isdigit():
+            raise ValueError(f"bad block length {size_text!r}")
+        size = int(size_text)
+        term = res.read_termination
+        res.read_termination = None
+        try:
+            body = res.read_bytes(size, chunk_size=max(size, 1)) if size else b""
+        finally:
+            res.read_termination = term
+        end = res.read_bytes(1)
+        if end != b"\n":
+            raise ValueError(f"block of {size} bytes not followed by its termination ({end!r})")
+    dtype = np.dtype(datatype).newbyteorder(">" if is_big_endian else "<")
+    return np.frombuffer(body, dtype=dtype).copy()
 
 
 # ---------------------------------------------------------------------------
@@ -635,7 +685,22 @@ class ScpiInstrument:
             size = len(values) * struct.calcsize(datatype)
             log.debug("%s << %s#<%d values, %d bytes>", self.name, command, len(values), size)
         try:
-            res.write_binary_values(command, values, datatype=datatype, is_big_endian=False)
+            sock = session_socket(res) if is_socket_resource(self.resource) else None
+            if sock is None:
+                res.write_binary_values(command, values, datatype=datatype, is_big_endian=False)
+            else:
+                # pyvisa-py writes a socket in 4 kB pieces, each after a select(): a
+                # 240 kB waveform is 60 system calls; one sendall (within the VISA
+                # timeout) sends the same bytes
+                message = command.encode(res.encoding) + pyvisa.util.to_ieee_block(
+                    values, datatype, False
+                )
+                previous = sock.gettimeout()
+                sock.settimeout(res.timeout / 1000 if res.timeout else None)
+                try:
+                    sock.sendall(message + res.write_termination.encode(res.encoding))
+                finally:
+                    sock.settimeout(previous)
         except _TRANSPORT_ERRORS as exc:
             self._broken = True
             raise self._transport_error(exc, repr(command + "#<block>")) from exc
@@ -653,9 +718,7 @@ class ScpiInstrument:
             while self._owed_replies:
                 res.read()
                 self._owed_replies -= 1
-            data = res.read_binary_values(
-                datatype=datatype, is_big_endian=is_big_endian, container=np.array
-            )
+            data = read_block(res, datatype, is_big_endian)
         except _TRANSPORT_ERRORS as exc:
             self._broken = True  # the rest of the block may still come: no telling where it ends
             raise self._transport_error(exc, repr(command)) from exc
