@@ -97,7 +97,7 @@ from drivers.waveform import (
     Layout,
     StepResponse,
     analyse_steps,
-    extract_nodes,
+    extract_segments,
     find_preamble,
     guard_samples,
     refine_start,
@@ -849,11 +849,15 @@ class AwgOscBackend(ReservoirBackend):
         """
         lay = self.layout
         start = self._locate(record)
-        out = np.empty((segments, self.n_nodes))
-        for i in range(segments):
-            out[i] = extract_nodes(
-                record, start + lay.segment_offset(i), self.n_nodes, self.scope_spn, self.guard
-            )
+        out = extract_segments(
+            record,
+            start + lay.data_offset,
+            lay.scope_stride,
+            segments,
+            self.n_nodes,
+            self.scope_spn,
+            self.guard,
+        )
         out = (out - self.dark_volts) * (1.0 / self.peak_volts)
         return out[0] if segments == 1 else out
 

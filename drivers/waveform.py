@@ -114,9 +114,14 @@ class Layout:
         """AWG samples from segment 0's start to segment ``k - 1``'s end (guards included)."""
         return (k - 1) * self.stride + self.data_len
 
+    @property
+    def scope_stride(self) -> int:
+        """Scope samples from one segment's first node to the next one's."""
+        return (self.n_nodes + self.guard_nodes) * self.scope_spn
+
     def segment_offset(self, i: int) -> int:
         """Scope samples from the preamble's start to node 0 of segment ``i``."""
-        return self.data_offset + int(round(i * self.stride * self.ratio))
+        return self.data_offset + i * self.scope_stride
 
     def batch_samples(self, segments: np.ndarray) -> np.ndarray:
         """Segments ``(k, data_len)`` in AWG units laid out with zero guards (float32)."""
@@ -217,6 +222,31 @@ def extract_nodes(record: np.ndarray, start: int, n_nodes: int, spn: int, guard:
         )
     block = record[start:stop].reshape(n_nodes, spn)
     return block[:, guard : spn - guard].mean(axis=1)
+
+
+def extract_segments(
+    record: np.ndarray, start: int, stride: int, segments: int, n_nodes: int, spn: int, guard: int
+) -> np.ndarray:
+    """:func:`extract_nodes` of ``segments`` segments ``stride`` scope samples apart, at once.
+
+    Segment i's nodes start at ``start + i stride``. Returns ``(segments, n_nodes)``
+    float64 volts, each value the same mean as :func:`extract_nodes` gives.
+    """
+    span = n_nodes * spn
+    stop = start + (segments - 1) * stride + span
+    if start < 0 or stop > record.size or stride < span:
+        raise InstrumentError(
+            f"{segments} segments of nodes span samples {start} to {stop} but the record has "
+            f"{record.size}; raise scope.record_length or recalibrate"
+        )
+    r = np.ascontiguousarray(record)
+    block = np.lib.stride_tricks.as_strided(
+        r[start:],
+        shape=(segments, n_nodes, spn),
+        strides=(stride * r.itemsize, spn * r.itemsize, r.itemsize),
+        writeable=False,
+    )
+    return block[:, :, guard : spn - guard].mean(axis=2)
 
 
 def settle_time(

@@ -30,7 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_backend.optics import OpticalChain, first_order_lowpass, zoh_lowpass_at
+from sim_backend.optics import (
+    OpticalChain,
+    first_order_lowpass,
+    lowpass_coefficient,
+    zoh_lowpass_at,
+)
+
+from .record_kernel import detector_codes
 
 
 @dataclass(frozen=True)
@@ -153,6 +160,69 @@ class OpticalBench:
                 first_after = max(hi, lo, 0)
                 t_after = t_first + np.arange(first_after, m) * step - n_awg * step
                 view[first_after:] = idle + (ends[-1] - idle) * np.exp(-t_after / tau)
+        return out
+
+    def detector_codes_uniform(
+        self,
+        play: Play,
+        channel: int,
+        t0_s: float,
+        dt_s: float,
+        noise: np.ndarray,
+        sigma_v: float,
+        gain: float,
+        offset: float,
+        n: int,
+    ) -> np.ndarray | None:
+        """ADC codes (int16) of ``rint((volts + sigma noise) gain + offset)`` at ``t0_s + k dt_s``.
+
+        The detector's signal (:meth:`detector_volts_uniform`) with the scope's
+        noise and quantisation in one pass (:mod:`.record_kernel`). None when
+        ``channel`` does not carry the detector, the play is periodic, or the
+        AWG's sample period is not a whole number of ``dt_s``: the caller
+        then takes the general path.
+        """
+        step = 1.0 / play.sample_rate_hz
+        ratio = step / dt_s
+        r = int(round(ratio))
+        if self._source(channel) != 1 or play.periodic or r < 1 or abs(ratio - r) > 1e-9:
+            return None
+        chain = self.chain
+        idle = float(chain.detector_levels(np.asarray(play.idle_volts)))
+        bw = chain.detector_bandwidth_hz
+        tau = 1.0 / (2 * np.pi * bw)
+        t0 = t0_s - self.cable_delay_s
+        phases = min(r, n)
+        first = np.empty(phases, dtype=np.int64)
+        decay = np.empty(phases)
+        t_first = np.empty(phases)
+        for phase in range(phases):  # as detector_volts_uniform, phase by phase
+            t_first[phase] = t0 + phase * dt_s
+            u0 = t_first[phase] / step
+            k0 = int(np.floor(u0))
+            first[phase] = k0
+            decay[phase] = float(np.exp(-((u0 - k0) * step) / tau))
+        out = np.empty(n, dtype=np.int16)
+        detector_codes(
+            np.ascontiguousarray(play.volts, dtype=np.float64),
+            chain.amplifier_gain,
+            np.pi / (2 * chain.v_pi),
+            chain.bias_phase_rad,
+            chain.peak_volts,
+            idle,
+            lowpass_coefficient(step, bw),
+            r,
+            first,
+            decay,
+            t_first,
+            step,
+            tau,
+            noise,
+            sigma_v,
+            gain,
+            offset,
+            out,
+        )
         return out
 
     def channel_volts_uniform(

@@ -281,22 +281,32 @@ class ScopeInstrument(ScpiInstrument):
         v = record.vertical[channel]
         dt = 1.0 / record.sample_rate_hz
         sigma = self.optical_bench.noise_volts(channel)
+        gain = CODES_PER_DIV / v.scale_v
+        offset = (v.position_div - v.offset_v / v.scale_v) * CODES_PER_DIV
         acc = None
         for ev in record.events:
-            volts = self.optical_bench.channel_volts_uniform(
-                ev.play, channel, ev.t_trigger_s + record.xzero_s, dt, record.length
-            )
+            t0_s = ev.t_trigger_s + record.xzero_s
             if sigma > 0:
                 rng = np.random.default_rng([ev.seed, channel])
-                noise = rng.standard_normal(volts.shape, dtype=np.float32)
-                volts += sigma * noise
-            # codes = rint(((volts - offset) / scale + position) * codes per division)
-            gain = CODES_PER_DIV / v.scale_v
-            volts *= gain
-            volts += (v.position_div - v.offset_v / v.scale_v) * CODES_PER_DIV
-            c = np.clip(np.rint(volts, out=volts), -128, 127, out=volts)
-            acc = c if acc is None else acc + c
-        out = acc / len(record.events) if record.average else acc.astype(np.int16)
+                noise = rng.standard_normal(record.length, dtype=np.float32)
+            else:
+                noise = np.zeros(0, dtype=np.float32)
+            # the detector channel in one pass (record_kernel); None: the general path
+            c = self.optical_bench.detector_codes_uniform(
+                ev.play, channel, t0_s, dt, noise, sigma, gain, offset, record.length
+            )
+            if c is None:
+                volts = self.optical_bench.channel_volts_uniform(
+                    ev.play, channel, t0_s, dt, record.length
+                )
+                if sigma > 0:
+                    volts += sigma * noise
+                # codes = rint(((volts - offset) / scale + position) * codes per division)
+                volts *= gain
+                volts += offset
+                c = np.clip(np.rint(volts, out=volts), -128, 127, out=volts)
+            acc = c if acc is None else np.add(acc, c, dtype=np.float64)  # AVErage: a sum
+        out = acc / len(record.events) if record.average else acc.astype(np.int16, copy=False)
         record.cache[channel] = out
         return out
 
@@ -316,7 +326,9 @@ class ScopeInstrument(ScpiInstrument):
             raise ScpiError(-222, f"DATa:STARt {self.data_start} beyond the record ({rec.length})")
         codes = self.codes(rec, self.data_source)[start : start + n]
         self.charge(self.timing.scope_record(n))
-        if self.byt_nr == 1:
+        if codes.dtype.kind in "iu":  # SAMple mode: already whole codes
+            values = codes if self.byt_nr == 1 else codes.astype(np.int32) * 256
+        elif self.byt_nr == 1:
             values = np.rint(codes).astype(np.int16)
         else:
             values = np.clip(np.rint(codes * 256), -32768, 32767).astype(np.int32)
