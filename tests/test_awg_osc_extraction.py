@@ -14,6 +14,7 @@ from drivers.waveform import (
     BARKER13,
     Layout,
     extract_nodes,
+    extract_segments,
     find_preamble,
     guard_samples,
     refine_start,
@@ -153,3 +154,12 @@ def test_settings_require_whole_samples_per_node():
         AwgOscSettings.model_validate(
             {"scope": {"signal_channel": 2}}, context={"reservoir": ReservoirSection()}
         )
+
+
+def test_extract_segments_is_extract_nodes_per_segment():
+    record = np.random.default_rng(0).normal(size=5000)
+    got = extract_segments(record, 37, 1100, 4, 50, 20, 3)
+    want = np.stack([extract_nodes(record, 37 + i * 1100, 50, 20, 3) for i in range(4)])
+    assert np.array_equal(got, want)
+    with pytest.raises(InstrumentError, match="record has"):
+        extract_segments(record, 37, 1100, 5, 50, 20, 3)  # the fifth segment runs past the end

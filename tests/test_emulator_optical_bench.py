@@ -324,3 +324,39 @@ def test_servers_run_on_their_own_threads():
         t.join(2.0)
         assert answers and answers[0].startswith("TEKTRONIX,AWG70002A")
         scope.close()
+
+
+@pytest.mark.parametrize(
+    ("awg_samples", "record", "t0_s"),
+    [
+        (6194, 15000, 1.2e-9),  # one segment's waveform, the record runs past the play
+        (6194, 15000, -5e-9),  # the record starts before the play (idle first)
+        (60284, 123000, 3.7e-9),  # ten segments
+    ],
+)
+def test_fused_record_codes_are_the_general_paths_bit_for_bit(awg_samples, record, t0_s):
+    """The detector channel's one-pass kernel gives the codes of the numpy path, same noise."""
+    from sim_backend.emulator.optical_bench import OpticalBench, Play
+    from sim_backend.emulator.scope import Acq, Record, ScopeInstrument, Vertical
+
+    bench = OpticalBench(OpticalChain())
+    scope = ScopeInstrument(bench)
+    rng = np.random.default_rng(awg_samples)
+    nodes = rng.uniform(-0.15, 0.15, awg_samples // 10 + 1)
+    volts = np.repeat(nodes, 10)[:awg_samples].astype(np.float32).astype(np.float64)
+    play = Play(volts, np.ones(awg_samples, dtype=bool), 25e9, 0.0, False)
+    vertical = {c: Vertical(0.035, 0.14, 0.0) for c in (1, 2, 3, 4)}
+
+    def codes() -> np.ndarray:
+        return scope.codes(Record(50e9, record, -1e-9, vertical, [Acq(play, t0_s, 5)], False), 1)
+
+    fused = codes()
+    general = bench.detector_codes_uniform
+    bench.detector_codes_uniform = lambda *a, **k: None  # the numpy path
+    try:
+        reference = codes()
+    finally:
+        bench.detector_codes_uniform = general
+    assert fused.dtype == reference.dtype == np.int16
+    assert np.array_equal(fused, reference)
+    assert len(np.unique(fused)) > 50  # a signal with noise, not a constant

@@ -95,6 +95,28 @@ def test_changing_one_trial_moves_the_others_by_less_than_the_noise(emu):
         assert np.abs(shift[2, :3]).max() < 2.5 * noise
 
 
+def test_node_statistics_do_not_depend_on_the_segment_position(emu):
+    """Every segment of ten, first to last, gives the mean and the noise of a one-trial step.
+
+    The same input in all ten segments, 16 captures each way: a trial in a
+    group sees what it sees alone but for the noise draws. A level error of
+    a third of the node noise in any segment, or 10 % more noise, fails.
+    """
+    repeats = 16
+    with make_backend(emu) as backend:
+        u = inputs(backend, 1, seed=4)[0]
+        alone = np.stack([backend.respond(u) for _ in range(repeats)])  # (R, N)
+        group = np.stack([backend.respond_batch(np.tile(u, (10, 1))) for _ in range(repeats)])
+    noise = float(np.sqrt(alone.var(axis=0, ddof=1).mean()))
+    assert 0.002 < noise < 0.008  # one node, one capture: the emulator's 4 mV over 0.28 V
+    for seg in range(10):
+        nodes = group[:, seg]
+        assert np.sqrt(nodes.var(axis=0, ddof=1).mean()) == pytest.approx(noise, rel=0.06), seg
+        z = (nodes.mean(axis=0) - alone.mean(axis=0)) / (noise * math.sqrt(2 / repeats))
+        assert np.sqrt(np.mean(z**2)) < 1.3, seg  # 1 when the means agree
+        assert abs(z.mean()) < 0.5, seg  # no common level offset either
+
+
 def test_guard_follows_a_slower_detector_and_a_short_guard_fails():
     chain = OpticalChain(detector_bandwidth_hz=1.5e9)
     with running_emulator(EmulatorConfig(seed=3, chain=chain)) as emu:
