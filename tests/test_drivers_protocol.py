@@ -243,3 +243,34 @@ def test_lost_connection_is_reported(emu):
     refused = AWG70002A(emu.awg_resource, timeout_s=0.3)
     with pytest.raises(InstrumentError):
         refused.open()
+
+
+def test_a_record_block_reads_whole_with_or_without_a_response_header():
+    """CURVe? of 12,000 one-byte codes (0x0A bytes among them) read as one block either way."""
+    import pyvisa
+
+    from drivers.scpi import read_block
+    from sim_backend.emulator.raw_client import RawClient, configure, step
+    from tests.conftest import open_visa
+
+    with running_emulator(EmulatorConfig(seed=5)) as emu:
+        awg, scope = RawClient(emu.awg_resource), RawClient(emu.scope_resource)
+        try:
+            configure(awg, scope)
+            u = np.random.default_rng(5).uniform(-1, 1, 6000).astype(np.float32)
+            raw = np.frombuffer(step(awg, scope, u), dtype=np.int8)
+            res = open_visa(pyvisa.ResourceManager("@py"), emu.scope_resource)
+            try:
+                got = {}
+                for header in ("OFF", "ON"):  # ON: the reply is ':CURVE #...'
+                    res.write(f"HEADer {header}")
+                    res.write("CURVe?")
+                    got[header] = read_block(res, "b", False)
+                    assert res.query("*IDN?").startswith("TEKTRONIX")  # nothing left unread
+            finally:
+                res.close()
+        finally:
+            awg.close()
+            scope.close()
+    assert np.count_nonzero(raw == 0x0A) > 10  # the termination byte occurs inside the data
+    assert np.array_equal(got["OFF"], raw) and np.array_equal(got["ON"], raw)
