@@ -9,10 +9,15 @@ Figures (medians over steps after a warm-up, docs/benchmarks.md):
   ``select``), which is the instruments' own;
 - ``awg_osc.upload_ms``, ``awg_osc.trigger_capture_ms`` (arm + trigger +
   ``*OPC?``), ``awg_osc.fetch_ms``, ``awg_osc.extract_ms``: the wall-time split;
-- ``awg_osc.per_trial_ms.B1``, ``.B16``, ``.B64``: one ``respond_batch`` of B
+- ``awg_osc.per_trial_ms.B1``, ``.B10``, ``.B16``, ``.B64``: one ``respond_batch`` of B
   trials multiplexed in one waveform and one capture, wall time / B (each
   step of a fresh backend whose waveform holds B segments), and
-  ``awg_osc.per_trial_ratio.B16``, ``.B64``: its median over B1's.
+  ``awg_osc.per_trial_ratio.B10``, ``.B16``, ``.B64``: its median over B1's (B = 10:
+  Fig. 3b's ten seeds in one lockstep group).
+
+:func:`lockstep_split` (not a ``labrl bench`` figure: it trains) splits a lockstep
+group's step into the round trip and the training loop's share, from a
+checkout of the repository.
 
 The emulator runs with the timing profile ``LABRL_TIMING`` names (``none``,
 ``lan`` or ``paper``, :mod:`sim_backend.emulator.timing`; ``labrl bench
@@ -31,13 +36,14 @@ import contextlib
 import os
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
 from labrl.bench import Figure, figure
 
 #: Trials per round trip of the per-trial figures.
-BATCHES = (1, 16, 64)
+BATCHES = (1, 10, 16, 64)
 
 
 @contextlib.contextmanager
@@ -93,6 +99,59 @@ def per_trial_timings(
             if i >= warmup:
                 out.append((time.perf_counter() - t0) * 1e3 / trials)
     return out
+
+
+def lockstep_split(
+    awg: str, scope: str, trials: int, episodes: int, out_dir: str
+) -> dict[str, float]:
+    """Train ``trials`` seeds of ``lab_configs/cartpole_awg_osc.yaml`` in lockstep, timed.
+
+    Returns ms per global step: ``step_ms`` in all, ``respond_ms`` in
+    ``respond_batch`` (the round trip of all trials' segments), ``rest_ms`` the
+    training loop's share (env steps, Eq. (3)-(4), records) and
+    ``rest_per_trial_ms``; ``steps`` counts the global steps. In this process
+    (numba's threads: as it is set), run directories under ``out_dir``.
+    """
+    from labrl.loop import make_backend, train_trials, trial_recipe
+    from labrl.recipe import load_recipe
+    from labrl.runs import RunDirectory
+
+    root = Path(__file__).resolve().parents[1]
+    recipe = load_recipe(
+        root / "lab_configs" / "cartpole_awg_osc.yaml",
+        [
+            f"backend.awg_osc.awg.resource={awg}",
+            f"backend.awg_osc.scope.resource={scope}",
+            f"run.episodes={episodes}",
+        ],
+    )
+    seeds = list(range(trials))
+    dirs = [RunDirectory.create(out_dir, f"s{s}") for s in seeds]
+    with make_backend(recipe, trial_seeds=seeds) as backend:
+        backend.warn_nominal = False
+        respond, spent = backend.respond_batch, [0.0, 0]
+
+        def timed(U: np.ndarray, active=None) -> np.ndarray:
+            t0 = time.perf_counter()
+            try:
+                return respond(U, active)
+            finally:
+                spent[0] += time.perf_counter() - t0
+                spent[1] += 1
+
+        backend.respond_batch = timed
+        t0 = time.perf_counter()
+        train_trials([trial_recipe(recipe, s) for s in seeds], backend, dirs)
+        wall = time.perf_counter() - t0
+    steps = max(spent[1], 1)
+    rest = (wall - spent[0]) / steps * 1e3
+    return {
+        "steps": steps,
+        "step_ms": wall / steps * 1e3,
+        "respond_ms": spent[0] / steps * 1e3,
+        "rest_ms": rest,
+        "rest_per_trial_ms": rest / trials,
+    }
 
 
 def step_timings(awg: str, scope: str, steps: int, warmup: int = 10) -> dict[str, list[float]]:

@@ -366,8 +366,10 @@ def test_bench_figures_against_the_in_process_emulator(monkeypatch):
         "awg_osc.fetch_ms",
         "awg_osc.extract_ms",
         "awg_osc.per_trial_ms.B1",
+        "awg_osc.per_trial_ms.B10",
         "awg_osc.per_trial_ms.B16",
         "awg_osc.per_trial_ms.B64",
+        "awg_osc.per_trial_ratio.B10",
         "awg_osc.per_trial_ratio.B16",
         "awg_osc.per_trial_ratio.B64",
     }
