@@ -170,12 +170,18 @@ def test_without_noise_the_group_gives_each_trial_its_episodes_alone(tmp_path):
         with open(out / "trials" / f"base-seed{seed}" / "episodes.csv", newline="") as f:
             return [(r["return"], r["steps"]) for r in csv.DictReader(f)]
 
+    # Eq. (4) from the 64th transition (agent.batch 64): the group learns as each seed alone
+    episodes, learning = 12, ["--set", "run.state_interval_s=60", "--set", "agent.batch=64"]
     with running_emulator(quiet()) as emu:
-        group = sweep_args(emu, tmp_path / "group", trials=3, episodes=8)
+        group = sweep_args(emu, tmp_path / "group", trials=3, episodes=episodes)
+        group += learning
         assert CliRunner().invoke(app, group).exit_code == 0
     with running_emulator(quiet()) as emu:
-        alone = sweep_args(emu, tmp_path / "alone", trials=3, episodes=8)
+        alone = sweep_args(emu, tmp_path / "alone", trials=3, episodes=episodes)
         alone[alone.index("--lockstep") + 1] = "1"
+        alone += learning
         assert CliRunner().invoke(app, alone).exit_code == 0
     for seed in range(3):  # segments 1 and 2 too: the guard leaves nothing of the others
-        assert steps(tmp_path / "group", seed) == steps(tmp_path / "alone", seed)
+        group_steps = steps(tmp_path / "group", seed)
+        assert group_steps == steps(tmp_path / "alone", seed)
+        assert sum(int(n) for _, n in group_steps) > 64 + 100  # learned for 100+ steps

@@ -48,6 +48,7 @@ from sim_backend.optics import OpticalChain
 from .awg import LENGTH_MAX, AwgInstrument
 from .faults import BenchFaults, FaultConfig
 from .optical_bench import OpticalBench, Play
+from .record_kernel import warm_up
 from .scope import RECORD_MAX, ScopeInstrument
 from .timing import PROFILES, TimingProfile, timing_profile
 from .transport import InstrumentServer
@@ -123,6 +124,7 @@ class EmulatorHandle:
 def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     """Start both servers (call ``close()`` on the handle to stop them)."""
     cfg = config or EmulatorConfig()
+    warm_up()  # the record kernel compiled before a client can ask for a record
     timing = cfg.timing if isinstance(cfg.timing, TimingProfile) else timing_profile(cfg.timing)
     optical_bench = OpticalBench(
         cfg.chain,

@@ -93,3 +93,17 @@ def detector_codes(
                 volts += sigma32 * noise[i]
             x = np.rint(volts * gain + offset)
             out[i] = -128 if x < -128 else (127 if x > 127 else int(x))
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) :func:`detector_codes` now, not at the first CURVe?.
+
+    Called when the emulator starts, so that the first record of a session
+    answers within a driver's timeout.
+    """
+    one = np.ones(1)
+    detector_codes(
+        np.zeros(4), 1.0, 1.0, 0.0, 1.0, 0.5, 0.5, 2, np.zeros(2, dtype=np.int64), one.repeat(2),
+        one.repeat(2), 1.0, 1.0, np.zeros(0, dtype=np.float32), 0.0, 1.0, 0.0,
+        np.empty(8, dtype=np.int16),
+    )  # fmt: skip
