@@ -48,6 +48,7 @@ from sim_backend.optics import OpticalChain
 from .awg import LENGTH_MAX, AwgInstrument
 from .faults import BenchFaults, FaultConfig
 from .optical_bench import OpticalBench, Play
+from .record_kernel import warm_up
 from .scope import RECORD_MAX, ScopeInstrument
 from .timing import PROFILES, TimingProfile, timing_profile
 from .transport import InstrumentServer
@@ -126,6 +127,7 @@ def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     import scipy.signal  # noqa: F401
 
     cfg = config or EmulatorConfig()
+    warm_up()  # the record kernel compiled before a client can ask for a record
     timing = cfg.timing if isinstance(cfg.timing, TimingProfile) else timing_profile(cfg.timing)
     optical_bench = OpticalBench(
         cfg.chain,
