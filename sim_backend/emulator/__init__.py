@@ -48,7 +48,6 @@ from sim_backend.optics import OpticalChain
 from .awg import LENGTH_MAX, AwgInstrument
 from .faults import BenchFaults, FaultConfig
 from .optical_bench import OpticalBench, Play
-from .record_kernel import warm_up
 from .scope import RECORD_MAX, ScopeInstrument
 from .timing import PROFILES, TimingProfile, timing_profile
 from .transport import InstrumentServer
@@ -123,11 +122,14 @@ class EmulatorHandle:
 
 def start_emulator(config: EmulatorConfig | None = None) -> EmulatorHandle:
     """Start both servers (call ``close()`` on the handle to stop them)."""
-    # scipy's filters (about 1 s to import) now, not inside the first request's timeout
+    # scipy's filters and the record kernel (numba) imported and compiled now, not
+    # inside the first request's timeout (and not when `labrl` merely lists its commands)
     import scipy.signal  # noqa: F401
 
+    from .record_kernel import warm_up
+
     cfg = config or EmulatorConfig()
-    warm_up()  # the record kernel compiled before a client can ask for a record
+    warm_up()
     timing = cfg.timing if isinstance(cfg.timing, TimingProfile) else timing_profile(cfg.timing)
     optical_bench = OpticalBench(
         cfg.chain,

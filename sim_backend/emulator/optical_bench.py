@@ -37,8 +37,6 @@ from sim_backend.optics import (
     zoh_lowpass_at,
 )
 
-from .record_kernel import detector_codes
-
 
 @dataclass(frozen=True)
 class Play:
@@ -202,6 +200,8 @@ class OpticalBench:
             k0 = int(np.floor(u0))
             first[phase] = k0
             decay[phase] = float(np.exp(-((u0 - k0) * step) / tau))
+        from .record_kernel import detector_codes  # numba: compiled at the emulator's start
+
         out = np.empty(n, dtype=np.int16)
         detector_codes(
             np.ascontiguousarray(play.volts, dtype=np.float64),
