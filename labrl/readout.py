@@ -180,8 +180,8 @@ def probe_report(
 
     For ``labrl doctor`` and ``labrl calibrate``: the bench's c, not any run's.
     """
-    from labrl.loop import Seeds, make_encoder  # the loop imports this module
     from labrl.task import make_env
+    from labrl.trial import Seeds, make_encoder  # labrl.trial imports this module
 
     env = make_env(recipe)
     try:

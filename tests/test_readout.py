@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import labrl.loop as loop
+import labrl.trial as trial_module
 from labrl.errors import InputError
 from labrl.loop import Seeds, evaluate, make_backend, make_encoder, train
 from labrl.readout import READOUT_FILE, load_center, measure_centers, probe_inputs
@@ -74,7 +74,7 @@ def test_centred_run_records_c_and_a_resumed_run_never_measures_again(tmp_path, 
     def refuse(*args, **kwargs):
         raise AssertionError("a resumed run measured its centre again")
 
-    monkeypatch.setattr(loop, "measure_centers", refuse)
+    monkeypatch.setattr(trial_module, "measure_centers", refuse)
     longer = centred_recipe("run.episodes=9")
     with make_backend(longer) as backend:
         summary = train(longer, backend, rd, resume=True)
@@ -179,7 +179,8 @@ def test_learner_recipe_values_reach_the_kernel_and_the_state(tmp_path, update):
     assert learner["updates"] > 5
     assert learner["target_weights"].shape == state["weights"].shape
     assert not np.array_equal(learner["target_weights"], state["weights"])
-    agent, _ = loop.make_learner(recipe, Seeds(0), 2, recipe.reservoir.nodes, load_center(rd.path))
+    center = load_center(rd.path)
+    agent, _ = trial_module.make_learner(recipe, Seeds(0), 2, recipe.reservoir.nodes, center)
     assert (agent.target, agent.target_every, agent.nlms) == (update, 5, True)
 
 

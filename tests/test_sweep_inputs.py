@@ -81,9 +81,10 @@ def test_memory_of_one_trial_over_the_machine_is_refused(tmp_path):
 def test_a_lockstep_group_over_the_machine_is_refused_though_one_trial_fits(tmp_path):
     have = available_memory_bytes()
     assert have is not None
-    # each trial about 0.4 of what is free now: one fits, a group of 3 does not
-    nodes = max(600, math.ceil(0.4 * have / (2 * 4 * 10_000_000)))
-    memory = int(0.4 * have / (2 * nodes * 4))
+    # each trial about 0.4 of what is free now: one fits, a group of 3 does not (a
+    # transition holds about 9/8 of a float32 node vector: each vector is stored once)
+    nodes = max(600, math.ceil(0.4 * have / (4.5 * 10_000_000)))
+    memory = int(0.4 * have / (4.5 * nodes + 21))
     sets = ["--set", f"agent.memory={memory}", "--set", f"reservoir.nodes={nodes}"]
     line = refused(tmp_path, "--trials", "3", "--workers", "0", *sets, "--lockstep", "3")
     assert line.startswith("labrl: error: --lockstep 3: 1 group(s) of 3 trials at once need")
@@ -92,7 +93,7 @@ def test_a_lockstep_group_over_the_machine_is_refused_though_one_trial_fits(tmp_
 
 def test_memory_counts_the_trials_that_run_at_once(tmp_path, monkeypatch):
     plan = plan_sweep(None, ["reservoir.input_bias=0.8,0.9"], tmp_path / "s", trials=4)
-    assert plan.trial_bytes >= 4000 * 2 * 600 * 4  # the paper's replay memory, float32 nodes
+    assert plan.trial_bytes >= 4000 * 600 * 4  # the paper's replay memory, float32 nodes once
     monkeypatch.setattr(sweep_checks, "available_memory_bytes", lambda: int(2.5 * plan.trial_bytes))
     sweep_checks.check_memory(plan, lockstep=1, workers=0, scheduler=None)  # 1 at once
     sweep_checks.check_memory(plan, lockstep=2, workers=0, scheduler=None)  # 2 at once
