@@ -104,8 +104,11 @@ def check_run_options(
             raise InputError(
                 f"--lockstep {lockstep}: above backend.{kind.replace('-', '_')}.max_trials {cap}"
             )
-        if plan.updates != {"sequential"}:
-            raise InputError("--lockstep: needs agent.update=sequential")
+        if "mean" in plan.updates:  # lockstep is tested for the per-sample rules only
+            raise InputError(
+                "--lockstep: agent.update=mean runs one trial at a time (sequential, target "
+                "and double run in lockstep)"
+            )
     if not (plan.sequential or workers == 0) and importlib.util.find_spec("distributed") is None:
         raise InputError(
             "labrl sweep runs trials on Dask: pip install 'labrl[sweep]' "
