@@ -167,17 +167,18 @@ def test_refused_in_process_naming_file_and_key(case: Case, tmp_path: Path):
 
 
 def test_the_issues_memory_figure_against_a_fixed_machine(monkeypatch):
-    """agent.memory=10000000 with 600 nodes needs 44.8 GiB: refused on a machine with 16."""
+    """agent.memory=10000000 with 600 nodes needs 25.3 GiB (each node vector stored once):
+    refused on a machine with 16."""
     import labrl.memory_budget as recipe_module
 
     monkeypatch.setattr(recipe_module, "available_memory_bytes", lambda: 16 * 2**30)
     with pytest.raises(InputError) as info:
         check_task(load_recipe(None, ["agent.memory=10000000"]))
     assert str(info.value) == (
-        "--set agent.memory: agent.memory: the replay memory needs 44.8 GiB "
+        "--set agent.memory: agent.memory: the replay memory needs 25.3 GiB "
         "(10000000 transitions x 600 nodes); 16.0 GiB is available"
     )
-    check_task(load_recipe(None, ["agent.memory=1000000"]))  # 4.5 GiB fits
+    check_task(load_recipe(None, ["agent.memory=1000000"]))  # 2.5 GiB fits
 
 
 def same_line(line: str) -> str:

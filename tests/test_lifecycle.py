@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labrl import lifecycle, loop
+from labrl import lifecycle, loop, plots
 from labrl.errors import InstrumentError, LockedError
 from labrl.locks import run_lock
 from labrl.recipe import load_recipe
@@ -59,14 +59,15 @@ def group(tmp_path, monkeypatch):
         d.write_recipe(r.to_yaml())
         dirs.append(d)
     calls: list[dict] = []
+    real = loop.make_backend
 
     def make_backend(recipe, **kw):
         log: list = []
         calls.append({"recipe": recipe, "kw": kw, "log": log})
-        return Recorder(loop.make_backend(recipe), dirs, log, calls_close_error[0])
+        return Recorder(real(recipe), dirs, log, calls_close_error[0])
 
     calls_close_error = [None]
-    monkeypatch.setattr(lifecycle, "make_backend", make_backend)
+    monkeypatch.setattr(loop, "make_backend", make_backend)  # run_group imports it from there
     return recipes, dirs, calls, calls_close_error
 
 
@@ -159,7 +160,7 @@ def test_a_record_that_cannot_be_written_does_not_hide_the_first_error(group, mo
     def no_space(*a, **k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(lifecycle, "plot_rewards", no_space)
+    monkeypatch.setattr(plots, "plot_rewards", no_space)  # finish_run imports it from there
     outcomes = lifecycle.run_group(recipes, dirs, body)
     assert [o.message for o in outcomes] == ["instrument fault: scope lost"] * 3
     assert [o.summary for o in outcomes] == [None] * 3

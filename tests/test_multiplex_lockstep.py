@@ -124,7 +124,7 @@ def test_the_group_resumes_after_an_instrument_fault(tmp_path):
 def test_a_killed_group_resumes_and_a_second_owner_is_refused(tmp_path):
     out = tmp_path / "sweep"
     with running_emulator(EmulatorConfig(seed=2)) as emu:
-        args = sweep_args(emu, out, trials=3, episodes=15)
+        args = sweep_args(emu, out, trials=3, episodes=30)
         proc = subprocess.Popen(labrl_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         dirs = [out / "trials" / f"base-seed{s}" for s in range(3)]
         try:
@@ -149,13 +149,13 @@ def test_a_killed_group_resumes_and_a_second_owner_is_refused(tmp_path):
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=10)
         before = [episodes_of(d) for d in dirs]
-        assert all(2 <= len(b) < 15 for b in before), before
+        assert all(2 <= len(b) < 30 for b in before), before
         resumed = run_labrl(*args, timeout=240)  # the same sweep again: the group resumes
         assert resumed.returncode == 0, resumed.stderr
     assert [r["status"] for r in rows(out)] == ["completed"] * 3
     for d, b in zip(dirs, before, strict=True):
         eps = episodes_of(d)
-        assert eps == list(range(1, 16)) and eps[: len(b)] == b
+        assert eps == list(range(1, 31)) and eps[: len(b)] == b
 
 
 def test_without_noise_the_group_gives_each_trial_its_episodes_alone(tmp_path):

@@ -25,6 +25,7 @@ import yaml
 
 from labrl.errors import InputError
 from labrl.recipe import load_recipe
+from labrl.recipe_file import RecipeDumper
 from labrl.task import check_task
 from tests.conftest import LAB_CONFIGS
 from tests.test_bad_input import refusals, same_line, subprocess_cli
@@ -111,7 +112,8 @@ def set_at(data: dict, path: tuple, value: Any) -> None:
 
 
 def dump(data: Any, rng: random.Random) -> str:
-    return yaml.safe_dump(data, sort_keys=False, allow_unicode=rng.random() < 0.5)
+    # RecipeDumper quotes text that recipes read as a number ('1e-5'): a swapped-in text stays text
+    return yaml.dump(data, Dumper=RecipeDumper, sort_keys=False, allow_unicode=rng.random() < 0.5)
 
 
 def nested_text(rng: random.Random, depth: int) -> str:

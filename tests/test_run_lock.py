@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labrl import lifecycle
+from labrl import lifecycle, loop
 from labrl.errors import LockedError
 from labrl.locks import Holder, Lock, resource_lock, run_lock
 from labrl.recipe import load_recipe
@@ -120,9 +120,10 @@ class RecordingBackend:
 
 @pytest.fixture
 def recording(monkeypatch):
-    """``lifecycle.make_backend`` replaced by one that wraps the real backend in a recorder."""
+    """``labrl.loop.make_backend`` (what run_group calls) replaced by one that wraps the real
+    backend in a recorder."""
     made: list[dict] = []
-    real = lifecycle.make_backend
+    real = loop.make_backend
     resources = ["TCPIP0::127.0.0.1::4000::SOCKET", "TCPIP0::127.0.0.1::4001::SOCKET"]
 
     def make(recipe, **kw):
@@ -130,7 +131,7 @@ def recording(monkeypatch):
         made.append({"recipe": recipe, "kw": kw, "log": log})
         return RecordingBackend(real(recipe), resources, log)
 
-    monkeypatch.setattr(lifecycle, "make_backend", make)
+    monkeypatch.setattr(loop, "make_backend", make)
     return made
 
 
