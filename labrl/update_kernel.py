@@ -77,6 +77,24 @@ def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
 
 
 @njit(cache=True, fastmath=True, nogil=True)
+def _td_target_row(
+    weights: np.ndarray, memory: tuple, k: int, gamma32: np.float32, row: np.ndarray
+) -> np.float32:
+    """r + gamma max_b w_b . v' of stored transition ``k`` (r alone if it terminated), any
+    number of actions; ``row`` is scratch for the decoded v'."""
+    nodes, levels, _, next_index, _, reward, terminated = memory
+    if terminated[k]:
+        return reward[k]
+    vn = node_row(nodes, levels, next_index[k], row)
+    best = _dot(weights[0], vn)
+    for b in range(1, weights.shape[0]):
+        q = _dot(weights[b], vn)
+        if q > best:
+            best = q
+    return reward[k] + gamma32 * best
+
+
+@njit(cache=True, fastmath=True, nogil=True)
 def sequential_update(
     weights: np.ndarray, memory: tuple, index: np.ndarray, alpha: float, gamma: float,
     scratch: np.ndarray,
@@ -86,22 +104,13 @@ def sequential_update(
 
     Check the weights with :func:`all_finite` afterwards.
     """
-    nodes, levels, v_index, next_index, action, reward, terminated = memory
-    n_actions = weights.shape[0]
+    nodes, levels, v_index, _, action, _, _ = memory
     n = weights.shape[1]
     alpha32 = np.float32(alpha)
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
-        target = reward[k]
-        if not terminated[k]:
-            vn = node_row(nodes, levels, next_index[k], scratch[1])
-            best = _dot(weights[0], vn)
-            for b in range(1, n_actions):
-                q = _dot(weights[b], vn)
-                if q > best:
-                    best = q
-            target = reward[k] + gamma32 * best
+        target = _td_target_row(weights, memory, k, gamma32, scratch[1])
         vk = node_row(nodes, levels, v_index[k], scratch[0])
         a = action[k]
         wa = weights[a]
@@ -190,22 +199,14 @@ def mean_update(
     ``accum`` is a float32 array shaped like ``weights``. Kept for the
     ablation in PAPER_NOTES.md; the paper's procedure is ``sequential_update``.
     """
-    nodes, levels, v_index, next_index, action, reward, terminated = memory
+    nodes, levels, v_index, _, action, _, _ = memory
     n_actions = weights.shape[0]
     n = weights.shape[1]
     gamma32 = np.float32(gamma)
     accum[:] = 0.0
     for j in range(index.shape[0]):
         k = index[j]
-        target = reward[k]
-        if not terminated[k]:
-            vn = node_row(nodes, levels, next_index[k], scratch[1])
-            best = _dot(weights[0], vn)
-            for b in range(1, n_actions):
-                q = _dot(weights[b], vn)
-                if q > best:
-                    best = q
-            target = reward[k] + gamma32 * best
+        target = _td_target_row(weights, memory, k, gamma32, scratch[1])
         vk = node_row(nodes, levels, v_index[k], scratch[0])
         a = action[k]
         err = target - _dot(weights[a], vk)

@@ -17,21 +17,13 @@ from labrl.agent import LinearQAgent, Readouts
 from labrl.features import NodeFeatures, apply_features
 from labrl.replay import ReplayMemory
 from labrl.update_kernel import options, reference_update, sequential_update_many
+from tests.test_agent import memory_with
 
 N = 60
 
 
 def filled_memory(rng, size=200, n=N, n_actions=2, p_term=0.1):
-    m = ReplayMemory(size, n)
-    for _ in range(size):
-        m.add(
-            rng.random(n, dtype=np.float32),
-            int(rng.integers(n_actions)),
-            float(rng.choice([0.0, -1.0])),
-            rng.random(n, dtype=np.float32),
-            bool(rng.random() < p_term),
-        )
-    return m
+    return memory_with(rng, size, n, n_actions, p_term)
 
 
 def some_features(rng, n=N, bias=True):
