@@ -18,7 +18,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from labrl.features import NodeFeatures
+from labrl.features import NodeFeatures, apply_features
 from labrl.replay import ReplayBank, ReplayMemory
 from labrl.update_kernel import (
     MAX_FROM,
@@ -106,6 +106,7 @@ class LinearQAgent:
                 _opts[1][0] = self.weights
         self._opts, self._row = _opts, _row
         self._identity = self.features.is_identity
+        self._x = np.empty(self.weights.shape[1], np.float32)  # x(v) of the step being acted on
         self._scratch = np.zeros_like(self.weights)
         self._one = np.zeros(1, dtype=np.int64)
 
@@ -119,16 +120,24 @@ class LinearQAgent:
         """Minibatches of Eq. (4) applied so far."""
         return int(self._opts[2][self._row])
 
+    def _features_of(self, v: np.ndarray) -> np.ndarray:
+        """x(v) with the kernel's own centre and scale rows (no allocation per step)."""
+        if self._identity:
+            return v
+        t = self._row
+        apply_features(np.asarray(v, np.float32), self._opts[4][t], self._opts[5][t],
+                       self.features.bias, self._x)  # fmt: skip
+        return self._x
+
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . x(v) for every action."""
-        return self.weights @ (v if self.features.is_identity else self.features.transform(v))
+        return self.weights @ self._features_of(v)
 
     def act(self, v: np.ndarray, epsilon: float) -> int:
         """Epsilon-greedy action: random with probability epsilon, else argmax_a Q."""
         if epsilon > 0.0 and self.rng.random() < epsilon:
             return int(self.rng.integers(self.n_actions))
-        x = v if self._identity else self.features.transform(v)
-        return int(np.argmax(self.weights @ x))
+        return int(np.argmax(self.q_values(v)))
 
     def learn(self, memory: ReplayMemory, batch: int) -> bool:
         """One minibatch of Eq. (4) from ``memory``; False if the weights diverged.

@@ -233,3 +233,15 @@ def test_learner_state_resumes_bit_for_bit():
         )
     with pytest.raises(ValueError, match="do not fit"):
         paper.load_learner_state({"updates": 0, "features": f.state()})
+
+
+def test_acting_sees_the_features_the_kernel_learns_from():
+    rng = np.random.default_rng(7)
+    feats = NodeFeatures(
+        center=rng.random(N, dtype=np.float32), scale=rng.random(N, dtype=np.float32), bias=True
+    )
+    weights = rng.uniform(-1, 1, (3, N + 1)).astype(np.float32)
+    agents = Readouts(weights[None], [rng], 1e-3, 0.9, "sequential", 10, 4, features=feats).agents
+    for v in rng.random((3, N), dtype=np.float32):  # one buffer reused step after step
+        assert np.array_equal(agents[0].q_values(v), weights @ feats.transform(v))
+        assert agents[0].act(v, 0.0) == int(np.argmax(weights @ feats.transform(v)))
