@@ -18,21 +18,28 @@ import numpy as np
 
 from labrl.replay import ReplayBank
 from labrl.update_kernel import options, sequential_update_many, sequential_update_many_parallel
+from sim_backend.elm import adc_output_levels
 
-#: The 8-bit ADC of ``sim``'s default settings: 256 levels over [-0.1, 1.1].
-ADC_LEVELS = (np.arange(256) * (1.2 / 255) - 0.1).astype(np.float32)
+#: The 8-bit ADC of ``sim``'s default settings: 256 levels over [-0.1, 1.1],
+#: exactly affine in float32 (decoded with one multiply-add).
+ADC_LEVELS = adc_output_levels(8)
+#: The same range as float32(c * step + low) computed in float64: not affine in
+#: float32, decoded through the table.
+TABLE_LEVELS = (np.arange(256) * (1.2 / 255) - 0.1).astype(np.float32)
 
 
 def filled_bank(
-    n_trials: int, memory: int, n_nodes: int = 600, codes: bool = False, episode: int = 20
+    n_trials: int, memory: int, n_nodes: int = 600, codes: bool | str = False, episode: int = 20
 ) -> ReplayBank:
-    """A bank of ``n_trials`` full memories of random node vectors in episodes of ``episode``."""
+    """A bank of ``n_trials`` full memories of random node vectors in episodes of ``episode``:
+    float32, codes of ``ADC_LEVELS`` (``codes`` True) or of ``TABLE_LEVELS`` ("table")."""
     rng = np.random.default_rng(0)
-    bank = ReplayBank(n_trials, memory, n_nodes, ADC_LEVELS if codes else None)
+    levels = TABLE_LEVELS if codes == "table" else ADC_LEVELS
+    bank = ReplayBank(n_trials, memory, n_nodes, levels if codes else None)
 
     def vector() -> np.ndarray:
         if codes:
-            return ADC_LEVELS[rng.integers(0, 256, n_nodes)]
+            return levels[rng.integers(0, 256, n_nodes)]
         return rng.random(n_nodes, dtype=np.float32)
 
     for m in bank.memories():
@@ -49,7 +56,7 @@ def per_trial_update_us(
     memory: int,
     n_nodes: int = 600,
     repeats: int = 7,
-    codes: bool = False,
+    codes: bool | str = False,
     parallel: bool = False,
 ) -> tuple[float, int]:
     """(median over ``repeats`` of the per-trial time of one minibatch in us, bank bytes)."""
@@ -112,10 +119,10 @@ if __name__ == "__main__":
     cases = [(t, m, False) for t in (1, 16) for m in (300, 4000)]
     if numba.get_num_threads() > 1:
         cases.append((16, 4000, True))
-    for codes in (False, True):
+    for codes in (False, True, "table"):
         for n_trials, memory, parallel in cases:
             us, nbytes = per_trial_update_us(n_trials, memory, codes=codes, parallel=parallel)
-            kind = "uint8 codes" if codes else "float32    "
+            kind = {False: "float32    ", True: "uint8 codes", "table": "codes table"}[codes]
             how = f", {numba.get_num_threads()} threads" if parallel else ""
             print(
                 f"{kind} {n_trials:2d} trials x {memory:4d} transitions "

@@ -18,10 +18,12 @@ Node states as the instrument gave them: a backend whose node states take
 only a few values (an ADC's levels, ``ReservoirBackend.node_levels``) has
 each vector stored as codes (uint8 up to 256 levels, uint16 up to 65,536)
 into the float32 level table ``levels``, which the compiled update reads
-back (``labrl.update_kernel``). A vector is encoded only if every value is
-exactly (bit for bit) a level; otherwise the whole memory turns back to
-float32 (decoded exactly) and logs why. Storage is contiguous, so a
-minibatch is gathered by index inside the compiled update.
+back (``labrl.update_kernel``): with one multiply-add where the levels are
+exactly affine in float32 (:func:`affine_levels`), else through the table.
+A vector is encoded only if every value is exactly (bit for bit) a level;
+otherwise the whole memory turns back to float32 (decoded exactly) and logs
+why. Storage is contiguous, so a minibatch is gathered by index inside the
+compiled update.
 """
 
 from __future__ import annotations
@@ -105,6 +107,24 @@ def usable_levels(levels: np.ndarray | None) -> np.ndarray | None:
     return lv
 
 
+def affine_levels(levels: np.ndarray) -> np.ndarray | None:
+    """[[low, step]] (1, 2) float32 if level c is exactly float32(c) * step + low for
+    every code c, both with one rounding (FMA) and with two, else None.
+
+    The compiled update then decodes a code with one multiply-add instead of
+    a table look-up (:func:`labrl.update_kernel.node_row`).
+    """
+    low, step = levels[0], np.float32(levels[1] - levels[0])
+    c = np.arange(levels.size, dtype=np.float32)
+    fused = (c.astype(np.float64) * np.float64(step) + np.float64(low)).astype(np.float32)
+    rounded = c * step + low  # float32: product rounded, then sum rounded
+    if np.array_equal(fused.view(np.int32), levels.view(np.int32)) and np.array_equal(
+        rounded.view(np.int32), levels.view(np.int32)
+    ):
+        return np.array([[low, step]], np.float32)
+    return None
+
+
 class ReplayBank:
     """Stacked storage for the memories of several lockstep trials (module docstring).
 
@@ -127,6 +147,9 @@ class ReplayBank:
         if self.levels is None:
             self.levels = np.zeros(1, np.float32)  # unused; the kernel takes an array
         self.level_bits = self.levels.view(np.int32)
+        self.kernel_levels = affine_levels(self.levels) if dtype != np.float32 else None
+        if self.kernel_levels is None:
+            self.kernel_levels = self.levels
         self.n_chain = capacity + 1
         n_slots = self.n_chain + capacity // 8 + 1
         shape = (n_trials, capacity)
@@ -143,8 +166,8 @@ class ReplayBank:
         """The kernel's ``memory`` tuple (nodes, levels, v_index, next_index, action,
         reward, terminated), stacked over trials (:mod:`labrl.update_kernel`)."""
         if self._arrays is None:
-            self._arrays = (self.nodes, self.levels, self.v_index, self.next_index, self.action,
-                            self.reward, self.terminated)  # fmt: skip
+            self._arrays = (self.nodes, self.kernel_levels, self.v_index, self.next_index,
+                            self.action, self.reward, self.terminated)  # fmt: skip
         return self._arrays
 
     @property
@@ -182,7 +205,7 @@ class ReplayBank:
             return
         log.warning("replay memory: node states stored as float32, not codes: %s", reason)
         self.nodes = self.levels[self.nodes]
-        self.levels = np.zeros(1, np.float32)
+        self.levels = self.kernel_levels = np.zeros(1, np.float32)
         self.level_bits = self.levels.view(np.int32)
         self._arrays = None
 
@@ -247,11 +270,11 @@ class ReplayMemory:
         bank, r = self.bank, self.row
         if bank.n_trials == 1:
             return bank.arrays()
-        return tuple(a if a is bank.levels else a[r : r + 1] for a in bank.arrays())
+        return tuple(a if i == 1 else a[r : r + 1] for i, a in enumerate(bank.arrays()))
 
     def trial_arrays(self) -> tuple:
         """The kernel's ``memory`` tuple of this trial (not stacked)."""
-        return tuple(a if a is self.bank.levels else a[self.row] for a in self.bank.arrays())
+        return tuple(a if i == 1 else a[self.row] for i, a in enumerate(self.bank.arrays()))
 
     @property
     def nodes(self) -> np.ndarray:

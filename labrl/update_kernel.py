@@ -12,9 +12,10 @@ and a normalised step (NLMS). The kernels read a replay memory as
 :mod:`labrl.replay` stores it, the tuple ``memory = (nodes, levels,
 v_index, next_index, action, reward, terminated)``: transition k's v is
 row ``v_index[k]`` of ``nodes`` and v' row ``next_index[k]``, float32 rows
-read in place or codes decoded through the float32 table ``levels`` into
-a scratch row (:func:`node_row`), so both storages give the same float32
-operands and the same results bit for bit. The inner loops are contiguous
+read in place or codes decoded exactly into a scratch row (:func:`node_row`:
+one multiply-add per value where the levels are affine in float32, else the
+table ``levels``), so both storages give the same float32 operands and the
+same results bit for bit. The inner loops are contiguous
 float32 loops that numba vectorises; nothing is allocated per call.
 """
 
@@ -46,17 +47,36 @@ def all_finite(weights: np.ndarray) -> bool:
 
 def node_row(nodes: np.ndarray, levels: np.ndarray, slot: int, out: np.ndarray) -> np.ndarray:
     """Row ``slot`` of ``nodes`` (S, N) as float32: the row itself, or its codes decoded
-    through ``levels`` into ``out[:N]`` (exact: a table look-up)."""
+    into ``out[:N]``, exactly: ``levels`` (1, 2) ``[[low, step]]`` gives code c as
+    float32(c) * step + low (exact for those levels, :func:`labrl.replay.affine_levels`),
+    ``levels`` (L,) is the table of values."""
     if nodes.dtype == np.float32:
         return nodes[slot]
-    out[: nodes.shape[1]] = levels[nodes[slot]]
-    return out[: nodes.shape[1]]
+    n = nodes.shape[1]
+    if levels.ndim == 2:
+        out[:n] = nodes[slot].astype(np.float32) * levels[0, 1] + levels[0, 0]
+    else:
+        out[:n] = levels[nodes[slot]]
+    return out[:n]
 
 
 @overload(node_row, jit_options={"nogil": True})
 def _node_row_compiled(nodes, levels, slot, out):  # noqa: ANN001, ANN202 - numba types
     if nodes.dtype == types.float32:
         return lambda nodes, levels, slot, out: nodes[slot]
+
+    if levels.ndim == 2:
+
+        def decode_affine(nodes, levels, slot, out):  # noqa: ANN001, ANN202
+            row = nodes[slot]
+            n = row.shape[0]
+            low = levels[0, 0]
+            step = levels[0, 1]
+            for i in range(n):
+                out[i] = np.float32(row[i]) * step + low
+            return out[:n]
+
+        return decode_affine
 
     def decode(nodes, levels, slot, out):  # noqa: ANN001, ANN202
         row = nodes[slot]

@@ -101,12 +101,46 @@ def _elm_kernel(
             out[b, i] = x
 
 
+#: Significant bits of the ADC step (:func:`adc_grid`): a level is an integer
+#: of up to 24 - 16 = 8 bits times the step, exact in float32.
+ADC_STEP_BITS = 16
+
+
+def adc_grid(adc_levels: int, adc_low: float, adc_high: float) -> tuple[float, float]:
+    """The ADC's full-scale (low, high) moved onto a grid exact in float32.
+
+    The step (high - low) / levels is rounded to :data:`ADC_STEP_BITS`
+    significant bits and low to an integer multiple k of it, so level q is
+    (q + k) step: exact in float32 while |q + k| < 2^(24 - ADC_STEP_BITS)
+    (an 8-bit ADC whose range holds 0), and float32(q) * step + low gives
+    it exactly however it is evaluated (with or without FMA). Each end moves
+    by less than one step. Otherwise (more bits, a range far from 0) the
+    ends are returned as given.
+    """
+    step = (adc_high - adc_low) / adc_levels
+    mantissa, exponent = math.frexp(step)
+    step = math.ldexp(round(mantissa * 2**ADC_STEP_BITS), exponent - ADC_STEP_BITS)
+    k = round(adc_low / step)
+    if max(abs(k), abs(k + adc_levels)) >= 2 ** (24 - ADC_STEP_BITS):
+        return adc_low, adc_high
+    return k * step, (k + adc_levels) * step
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def _adc_output_levels(adc_levels: int, adc_low: float, adc_high: float, out: np.ndarray) -> None:
     """Every value the ADC step of :func:`_elm_kernel` can give, as it computes them."""
     step = (adc_high - adc_low) / adc_levels
     for q in range(adc_levels + 1):
         out[q] = q * step + adc_low
+
+
+def adc_output_levels(adc_bits: int, adc_low: float = -0.1, adc_high: float = 1.1) -> np.ndarray:
+    """The float32 values (2^bits,) an ADC of ``adc_bits`` gives (``SimBackend.node_levels``)."""
+    n = (1 << adc_bits) - 1
+    low, high = adc_grid(n, adc_low, adc_high)
+    out = np.empty(n + 1, np.float32)
+    _adc_output_levels(n, low, high, out)
+    return out
 
 
 class SimBackend(ReservoirBackend):
@@ -142,9 +176,11 @@ class SimBackend(ReservoirBackend):
         self._noise_row = [self.NOISE_BLOCK if self._noisy else 0] * self.n_trials
         self._noise = np.zeros((self.n_trials, self.n_nodes), dtype=np.float32)
         self._shape = (self.n_trials, self.n_nodes)
+        self._adc_low, self._adc_high = settings.adc_low, settings.adc_high
         if self._levels:  # node states are ADC codes: the replay memory may store them
-            self.node_levels = np.empty(self._levels + 1, np.float32)
-            _adc_output_levels(self._levels, settings.adc_low, settings.adc_high, self.node_levels)
+            self._adc_low, self._adc_high = adc_grid(self._levels, self._adc_low, self._adc_high)
+            self.node_levels = adc_output_levels(settings.adc_bits, settings.adc_low,
+                                                 settings.adc_high)  # fmt: skip
 
     def _next_noise(self, trial: int) -> np.ndarray:
         """Noise for trial ``trial``'s next input, (N,): the next row of its block."""
@@ -171,8 +207,8 @@ class SimBackend(ReservoirBackend):
             self._pole,
             s.detector_offset,
             self._levels,
-            s.adc_low,
-            s.adc_high,
+            self._adc_low,
+            self._adc_high,
         )
         return out
 

@@ -10,7 +10,7 @@ import pytest
 from labrl.backend import get_backend
 from labrl.errors import InputError
 from labrl.recipe import load_recipe
-from sim_backend.elm import SimBackend
+from sim_backend.elm import SimBackend, adc_grid
 from sim_backend.optics import model_phase, mzm_transmission, node_mean_lowpass
 
 
@@ -59,10 +59,12 @@ def test_adc_quantises_to_its_levels_and_clips():
     v = sim(
         "backend.sim.noise_std=0", "backend.sim.adc_bits=4", "backend.sim.detector_offset=0.3"
     ).respond(u)
-    step = (1.1 - -0.1) / 15
-    codes = (v - -0.1) / step
+    low, high = adc_grid(15, -0.1, 1.1)  # the range on a grid exact in float32
+    step = (high - low) / 15
+    assert abs(low - -0.1) < step and abs(high - 1.1) < step
+    codes = (v - low) / step
     np.testing.assert_allclose(codes, np.round(codes), atol=1e-4)
-    assert v.max() == pytest.approx(1.1, abs=1e-6)  # 1 + 0.3 clipped at the top of the range
+    assert v.max() == pytest.approx(high, abs=1e-6)  # 1 + 0.3 clipped at the top of the range
 
 
 def test_rng_state_round_trips():
