@@ -84,7 +84,9 @@ def agent_update_figure(
     from labrl.replay import ReplayMemory
 
     rng = np.random.default_rng(0)
-    levels = (np.arange(256) * (1.2 / 255) - 0.1).astype(np.float32)
+    from sim_backend.elm import adc_output_levels
+
+    levels = adc_output_levels(8)  # sim's 8-bit ADC, exactly affine in float32
     memory = ReplayMemory(4000, n_nodes, node_levels=levels if codes else None)
 
     def vector() -> np.ndarray:
