@@ -4,7 +4,8 @@
 256-sample minibatch (600 nodes, 2 actions) of ``sequential_update_many`` for
 1 or 16 trials with 300 or 4,000 stored transitions each (episodes of 20
 steps, each node vector stored once), with float32 node vectors (as ``dde``
-stores them) and with uint8 codes of an 8-bit ADC (as ``sim`` does), and for
+stores them), with uint8 codes of ``sim``'s 8-bit ADC (decoded with one
+multiply-add) and with codes into a level table that is not affine, and for
 16 trials on numba's threads: whether the update is bound by memory
 bandwidth or by arithmetic (docs/benchmarks.md).
 """
