@@ -12,10 +12,11 @@ and a normalised step (NLMS). The kernels read a replay memory as
 :mod:`labrl.replay` stores it, the tuple ``memory = (nodes, levels,
 v_index, next_index, action, reward, terminated)``: transition k's v is
 row ``v_index[k]`` of ``nodes`` and v' row ``next_index[k]``, float32 rows
-read in place or codes decoded exactly into a scratch row (:func:`node_row`:
-one multiply-add per value where the levels are affine in float32, else the
-table ``levels``), so both storages give the same float32 operands and the
-same results bit for bit. The inner loops are contiguous
+read in place or codes decoded exactly: one multiply-add per value where
+the levels are affine in float32, inside the loops of the 2- and 3-action
+kernels (:func:`node_value`) or into a scratch row (:func:`node_row`),
+else through the table ``levels`` into a scratch row; so both storages give
+the same float32 operands and the same results bit for bit. The inner loops are contiguous
 float32 loops that numba vectorises; nothing is allocated per call.
 """
 
@@ -88,6 +89,39 @@ def _node_row_compiled(nodes, levels, slot, out):  # noqa: ANN001, ANN202 - numb
     return decode
 
 
+def node_value(row: np.ndarray, levels: np.ndarray, i: int) -> np.float32:
+    """Value ``i`` of a stored node row as float32, decoded as :func:`node_row` does."""
+    if row.dtype == np.float32:
+        return row[i]
+    if levels.ndim == 2:
+        return np.float32(row[i]) * levels[0, 1] + levels[0, 0]
+    return levels[row[i]]
+
+
+@overload(node_value, jit_options={"nogil": True}, inline="always")
+def _node_value_compiled(row, levels, i):  # noqa: ANN001, ANN202 - numba types
+    if row.dtype == types.float32:
+        return lambda row, levels, i: row[i]
+    if levels.ndim == 2:
+        return lambda row, levels, i: np.float32(row[i]) * levels[0, 1] + levels[0, 0]
+    return lambda row, levels, i: levels[row[i]]
+
+
+def loop_row(nodes: np.ndarray, levels: np.ndarray, slot: int, out: np.ndarray) -> np.ndarray:
+    """Row ``slot`` for :func:`node_value` in a loop: as stored if float32 or codes with
+    affine ``levels`` (decoded in the loop), else decoded by :func:`node_row` into ``out``."""
+    if nodes.dtype == np.float32 or levels.ndim == 2:
+        return nodes[slot]
+    return node_row(nodes, levels, slot, out)
+
+
+@overload(loop_row, jit_options={"nogil": True}, inline="always")
+def _loop_row_compiled(nodes, levels, slot, out):  # noqa: ANN001, ANN202 - numba types
+    if nodes.dtype == types.float32 or levels.ndim == 2:
+        return lambda nodes, levels, slot, out: nodes[slot]
+    return lambda nodes, levels, slot, out: node_row(nodes, levels, slot, out)
+
+
 @njit(cache=True, fastmath=True, nogil=True)
 def _dot(w: np.ndarray, v: np.ndarray) -> np.float32:
     acc = np.float32(0.0)
@@ -136,7 +170,9 @@ def sequential_update_2(
     scratch: np.ndarray,
 ) -> None:  # fmt: skip
     """``sequential_update`` for two actions (CartPole): the three dot products of a
-    sample in one pass over the nodes, then the rank-1 step."""
+    sample in one pass over the nodes, then the rank-1 step; codes with affine
+    levels are decoded in those loops (:func:`node_value`), others into
+    ``scratch`` (2, N)."""
     nodes, levels, v_index, next_index, action, reward, terminated = memory
     n = weights.shape[1]
     w0 = weights[0]
@@ -145,23 +181,23 @@ def sequential_update_2(
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
-        vk = node_row(nodes, levels, v_index[k], scratch[0])
-        vn = node_row(nodes, levels, next_index[k], scratch[1])
+        vk = loop_row(nodes, levels, v_index[k], scratch[0])
+        vn = loop_row(nodes, levels, next_index[k], scratch[1])
         wa = weights[action[k]]
         d0 = np.float32(0.0)
         d1 = np.float32(0.0)
         q = np.float32(0.0)
         for i in range(n):
-            x = vn[i]
+            x = node_value(vn, levels, i)
             d0 += w0[i] * x
             d1 += w1[i] * x
-            q += wa[i] * vk[i]
+            q += wa[i] * node_value(vk, levels, i)
         target = reward[k]
         if not terminated[k]:
             target += gamma32 * max(d0, d1)
         step = alpha32 * (target - q)
         for i in range(n):
-            wa[i] += step * vk[i]
+            wa[i] += step * node_value(vk, levels, i)
 
 
 @njit(cache=True, fastmath=True, nogil=True)
@@ -169,7 +205,8 @@ def sequential_update_3(
     weights: np.ndarray, memory: tuple, index: np.ndarray, alpha: float, gamma: float,
     scratch: np.ndarray,
 ) -> None:  # fmt: skip
-    """``sequential_update`` for three actions (MountainCar, Acrobot), fused as for two."""
+    """``sequential_update`` for three actions (MountainCar, Acrobot), fused and decoding
+    as for two."""
     nodes, levels, v_index, next_index, action, reward, terminated = memory
     n = weights.shape[1]
     w0 = weights[0]
@@ -179,25 +216,25 @@ def sequential_update_3(
     gamma32 = np.float32(gamma)
     for j in range(index.shape[0]):
         k = index[j]
-        vk = node_row(nodes, levels, v_index[k], scratch[0])
-        vn = node_row(nodes, levels, next_index[k], scratch[1])
+        vk = loop_row(nodes, levels, v_index[k], scratch[0])
+        vn = loop_row(nodes, levels, next_index[k], scratch[1])
         wa = weights[action[k]]
         d0 = np.float32(0.0)
         d1 = np.float32(0.0)
         d2 = np.float32(0.0)
         q = np.float32(0.0)
         for i in range(n):
-            x = vn[i]
+            x = node_value(vn, levels, i)
             d0 += w0[i] * x
             d1 += w1[i] * x
             d2 += w2[i] * x
-            q += wa[i] * vk[i]
+            q += wa[i] * node_value(vk, levels, i)
         target = reward[k]
         if not terminated[k]:
             target += gamma32 * max(d0, max(d1, d2))
         step = alpha32 * (target - q)
         for i in range(n):
-            wa[i] += step * vk[i]
+            wa[i] += step * node_value(vk, levels, i)
 
 
 @njit(cache=True, fastmath=True, nogil=True)
