@@ -23,6 +23,7 @@ def parts_us(overrides: list[str]) -> dict[str, float]:
     from labrl.agent import Readouts, initial_weights
     from labrl.loop import Seeds, make_backend, make_encoder
     from labrl.recipe import load_recipe
+    from labrl.replay import stored_levels
     from labrl.task import make_env
 
     recipe = load_recipe(None, overrides)
@@ -34,7 +35,7 @@ def parts_us(overrides: list[str]) -> dict[str, float]:
     with make_backend(recipe) as backend:
         n = backend.n_nodes
         w = initial_weights(s.weights(), int(env.action_space.n), n, ag.weight_init)[None]
-        levels = backend.node_levels if ag.replay_storage == "codes" else None
+        levels = stored_levels(ag.replay_storage, backend.node_levels)
         ro = Readouts(w, [s.agent()], ag.alpha, ag.gamma, ag.update, ag.memory, ag.batch,
                       node_levels=levels)  # fmt: skip
         agent, memory = ro.agents[0], ro.memories[0]

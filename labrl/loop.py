@@ -34,6 +34,7 @@ from labrl.readout import (
     save_center,
 )
 from labrl.recipe import Recipe
+from labrl.replay import stored_levels
 from labrl.runs import RunDirectory, summarise
 from labrl.task import make_env, reward_threshold, standard_score
 from labrl.trial import (
@@ -232,7 +233,7 @@ def _train(
         # before any trial is restored: the probe leaves each trial's backend state as found
         centers = readout_centers(recipes, backend, encoders, run_dirs, states)
         features = None if centers[0] is None else [c.features() for c in centers]
-        levels = backend.node_levels if ag.replay_storage == "codes" else None
+        levels = stored_levels(ag.replay_storage, backend.node_levels)
         readouts = Readouts(weights, [s.agent() for s in seeds], ag.alpha, ag.gamma,
                             UPDATE_RULE[ag.update], ag.memory, ag.batch, features,
                             **learner_options(recipes[0]), node_levels=levels)  # fmt: skip

@@ -193,11 +193,12 @@ class AgentSection(Section):
         "terminal, as gym's single done flag did when the paper was written",
     )
     weight_init: float = Field(0.1, ge=0, description="initial weights uniform in [-w, w]")
-    replay_storage: Literal["float32", "codes"] = Field(
-        "float32",
-        description="node states in the replay memory: float32, or codes: the backend's ADC "
-        "codes where exact (sim: uint8, 4x less memory and state, identical results, a "
-        "slower update on CPUs with slow gathers: docs/benchmarks.md)",
+    replay_storage: Literal["auto", "float32", "codes"] = Field(
+        "auto",
+        description="node states in the replay memory: codes (the backend's ADC codes where "
+        "exact: sim's uint8, 4x less memory and state, identical results), float32, or auto: "
+        "codes where the compiled update decodes them with one multiply-add (sim's ADC "
+        "grid), else float32 (docs/benchmarks.md)",
     )
 
     @property

@@ -125,6 +125,21 @@ def affine_levels(levels: np.ndarray) -> np.ndarray | None:
     return None
 
 
+def stored_levels(storage: str, node_levels: np.ndarray | None) -> np.ndarray | None:
+    """The level table a replay memory stores codes into for ``agent.replay_storage``
+    (``auto``, ``float32`` or ``codes``), or None: float32.
+
+    ``auto`` stores codes only where :func:`affine_levels` holds (one multiply-add
+    decodes them, faster than float32 rows from cache); ``codes`` also through a table.
+    """
+    if storage == "float32" or node_levels is None:
+        return None
+    levels = usable_levels(node_levels)
+    if storage == "auto" and (levels is None or affine_levels(levels) is None):
+        return None
+    return node_levels
+
+
 class ReplayBank:
     """Stacked storage for the memories of several lockstep trials (module docstring).
 

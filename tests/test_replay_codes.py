@@ -6,7 +6,7 @@ import numpy as np
 
 from labrl import loop, state_file
 from labrl.recipe import load_recipe
-from labrl.replay import ReplayMemory
+from labrl.replay import ReplayMemory, stored_levels
 from labrl.runs import RunDirectory
 
 COLUMNS = ["episode", "return", "steps", "epsilon", "train_return", "total_steps"]
@@ -47,7 +47,7 @@ def test_a_run_stored_as_codes_equals_the_float32_run(tmp_path):
     """The same sim run with codes and with float32 storage: the same episodes and weights;
     the codes run's resumable state holds uint8 node vectors and the level table."""
     codes = train(tmp_path, "codes", ["agent.replay_storage=codes"])
-    floats = train(tmp_path, "floats", [])
+    floats = train(tmp_path, "floats", ["agent.replay_storage=float32"])
     assert codes[0] == floats[0] and len(codes[0]) == 20
     assert np.array_equal(codes[1], floats[1])
     mem_c, mem_f = codes[2]["memory"], floats[2]["memory"]
@@ -68,7 +68,26 @@ def test_a_lockstep_group_stored_as_codes_equals_each_seed_alone(tmp_path):
     with loop.make_backend(recipe, trial_seeds=seeds) as backend:
         loop.train_trials([loop.trial_recipe(recipe, s) for s in seeds], backend, dirs)
     for s, rd in zip(seeds, dirs, strict=True):
-        rows, weights, _ = train(tmp_path, f"a{s}", [f"run.seed={s}", "run.episodes=12"])
+        rows, weights, _ = train(
+            tmp_path, f"a{s}", [f"run.seed={s}", "run.episodes=12", "agent.replay_storage=float32"]
+        )
         assert [{k: r[k] for k in COLUMNS} for r in rd.read_episodes()] == rows
         assert np.array_equal(rd.load_checkpoint()[1], weights)
         assert state_file.read(rd.state_path)["memory"]["chain_nodes"].dtype == np.uint8
+
+
+def test_auto_stores_codes_only_where_one_multiply_add_decodes_them(tmp_path):
+    """``agent.replay_storage: auto`` (the default): sim's ADC grid is stored as codes; a
+    level table that is not affine in float32, or no levels at all, as float32."""
+    recipe = load_recipe(None, [])
+    assert recipe.agent.replay_storage == "auto"
+    with loop.make_backend(recipe) as sim:
+        grid = sim.node_levels
+    assert stored_levels("auto", grid) is grid
+    # levels rounded once from float64 (not on a float32 grid): only "codes" keys them
+    table = (np.arange(256) * (1.2 / 255) - 0.1).astype(np.float32)
+    assert stored_levels("auto", table) is None
+    assert stored_levels("codes", table) is table
+    assert stored_levels("float32", grid) is None and stored_levels("auto", None) is None
+    _, _, state = train(tmp_path, "default", [])
+    assert state["memory"]["chain_nodes"].dtype == np.uint8
