@@ -93,6 +93,8 @@ TASKS: dict[str, Task] = {
         {
             "labrl-sim": ("lab_configs/cartpole_sim.yaml", 300),
             "labrl-dde": ("lab_configs/cartpole_dde.yaml", 300),
+            "labrl-sim-best": ("lab_configs/cartpole_sim_best.yaml", 300),
+            "labrl-dde-best": ("lab_configs/cartpole_dde_best.yaml", 300),
         },
         "CartPole-v1",
         100_000,
@@ -103,6 +105,7 @@ TASKS: dict[str, Task] = {
         {
             "labrl-sim": ("lab_configs/mountaincar_sim.yaml", 1000),
             "labrl-dde": ("lab_configs/mountaincar_dde.yaml", 1000),
+            "labrl-dde-best": ("lab_configs/mountaincar_dde_best.yaml", 1000),
         },
         "MountainCar-v0",
         None,
@@ -756,9 +759,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--methods",
         nargs="+",
-        choices=["labrl-sim", "labrl-dde", *PEERS],
+        choices=sorted({m for t in TASKS.values() for m in t.labrl} | set(PEERS)),
         default=None,
-        help="a subset of the methods (default: all)",
+        help="a subset of the methods (default: all the task's; labrl-*-best: the "
+        "lab_configs/*_best.yaml recipes)",
     )
     p.add_argument("--episodes", type=int, default=None, help="labrl episodes (default: task's)")
     p.add_argument(
@@ -809,6 +813,10 @@ def main(argv: list[str] | None = None) -> int:
         args.episodes = args.episodes or (110 if task.env_id.startswith("CartPole") else 5)
         args.peer_steps = args.peer_steps or 4096
     methods = args.methods or [*task.labrl, *PEERS]
+    unknown = [m for m in methods if m not in task.labrl and m not in PEERS]
+    if unknown:
+        print(f"--methods: {', '.join(unknown)} not offered for {task.env_id}", file=sys.stderr)
+        return 2
     suffix = "_quick" if args.quick else ""
     args.out.mkdir(parents=True, exist_ok=True)
     command = "python -m benchmarks.peers " + " ".join(sys.argv[1:] if argv is None else argv)
