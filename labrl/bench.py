@@ -82,10 +82,9 @@ def agent_update_figure(
     """
     from labrl.agent import LinearQAgent, initial_weights
     from labrl.replay import ReplayMemory
-
-    rng = np.random.default_rng(0)
     from sim_backend.elm import adc_output_levels
 
+    rng = np.random.default_rng(0)
     levels = adc_output_levels(8)  # sim's 8-bit ADC, exactly affine in float32
     memory = ReplayMemory(4000, n_nodes, node_levels=levels if codes else None)
 
