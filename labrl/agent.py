@@ -12,7 +12,8 @@ call per step; :class:`LinearQAgent` is one readout.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numba
@@ -181,6 +182,42 @@ class LinearQAgent:
             self._opts[1][self._row] = state["target_weights"]
 
 
+class FasterUpdate:
+    """Picks the faster of two calls that give the same result: the serial and the threaded
+    multi-trial Eq. (4) update (bit for bit the same weights either way).
+
+    Which is faster depends on what else the cores do (on 2 cores shared with an
+    emulator or other runs the threaded update can be 3x slower, docs/benchmarks.md),
+    so the choice is measured where it runs: ``probes`` timed calls of each,
+    alternating, after one untimed warm-up call of each (the thread pool's start), then
+    the one with the lower median for the next ``keep`` calls, then measured again.
+    """
+
+    def __init__(self, serial: Callable, threaded: Callable, probes: int = 5, keep: int = 2000):
+        self.variants = (serial, threaded)
+        self.probes, self.keep = probes, keep
+        self._times: tuple[list[float], list[float]] = ([], [])
+        self._calls = 0  # since the last measurement began
+        self.choice: int | None = None  # 0 serial, 1 threaded; None while measuring
+
+    def __call__(self, *args: Any) -> None:
+        if self.choice is not None:
+            self.variants[self.choice](*args)
+            self._calls += 1
+            if self._calls >= self.keep:
+                self.choice, self._calls, self._times = None, 0, ([], [])
+            return
+        k = self._calls % 2
+        t0 = time.perf_counter()
+        self.variants[k](*args)
+        if self._calls >= 2:  # the first call of each is a warm-up
+            self._times[k].append(time.perf_counter() - t0)
+        self._calls += 1
+        if len(self._times[1]) >= self.probes:
+            serial, threaded = (float(np.median(t)) for t in self._times)
+            self.choice, self._calls = int(threaded < serial), 0
+
+
 class Readouts:
     """The readouts and replay memories of B trials, trained together by Eq. (4).
 
@@ -259,7 +296,7 @@ class Readouts:
         self._index = np.zeros((n_trials, batch), dtype=np.int64)
         self._all = np.arange(n_trials, dtype=np.int64)
         self._scratch = np.zeros_like(self.weights[0])
-        self._threads = 0  # numba's threads, asked when two trials first learn together
+        self._faster: Callable | None = None  # the group update, chosen when two first learn
 
     def learn(self, trials: list[int]) -> list[int]:
         """One minibatch of Eq. (4) for each of ``trials`` (ascending); returns those whose
@@ -272,10 +309,12 @@ class Readouts:
             update = sequential_update_many
             if len(trials) > 1:
                 # numba's threads (NUMBA_NUM_THREADS; a sweep worker gets its share of
-                # the cores) split the trials' updates; the result is the same either way
-                self._threads = self._threads or numba.get_num_threads()
-                if self._threads > 1:
-                    update = sequential_update_many_parallel
+                # the cores) may split the trials' updates, where that is measured faster
+                if self._faster is None:
+                    threads = numba.get_num_threads() > 1
+                    self._faster = (FasterUpdate(update, sequential_update_many_parallel)
+                                    if threads else update)  # fmt: skip
+                update = self._faster
             update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:

@@ -161,3 +161,33 @@ def test_readouts_learn_each_trial_as_a_single_readout(update, n_actions):
         assert np.array_equal(group.agents[i].weights, group.weights[i])
     group.bank.nodes[1] = 1e30
     assert group.learn([0, 1, 2]) == [1]
+
+
+def test_the_group_update_runs_the_variant_measured_faster_and_measures_again():
+    """FasterUpdate: each call runs exactly one variant with the caller's arguments; after
+    the warm-ups and probes it keeps to the faster for ``keep`` calls, then measures again."""
+    import time
+
+    from labrl.agent import FasterUpdate
+
+    calls = {"serial": [], "threaded": []}
+
+    def slow(*args):
+        calls["serial"].append(args)
+        time.sleep(0.005)
+
+    def fast(*args):
+        calls["threaded"].append(args)
+
+    choose = FasterUpdate(slow, fast, probes=3, keep=10)
+    for j in range(2 + 2 * 3):  # warm-up of each, then three timed calls of each
+        choose(j)
+    assert choose.choice == 1 and len(calls["serial"]) == len(calls["threaded"]) == 4
+    for j in range(10):
+        choose(100 + j)
+    assert calls["threaded"][-10:] == [(100 + j,) for j in range(10)]
+    assert len(calls["serial"]) == 4 and choose.choice is None  # measuring again
+    choose.variants = (fast, slow)  # what is faster changed: the serial call now
+    for j in range(8):
+        choose(j)
+    assert choose.choice == 0
