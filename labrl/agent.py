@@ -19,6 +19,7 @@ import numba
 import numpy as np
 
 from labrl.features import NodeFeatures, apply_features
+from labrl.least_squares import LeastSquaresLearner, LeastSquaresSettings
 from labrl.replay import ReplayBank, ReplayMemory
 from labrl.update_kernel import (
     MAX_FROM,
@@ -59,6 +60,7 @@ class LinearQAgent:
         target_every: K, minibatches between refreshes of w~ (before minibatch 0, K, 2K...).
         nlms: normalised step alpha / (nlms_eps + ||x||^2).
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
+        least_squares: with update "least_squares", what :mod:`labrl.least_squares` solves.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -75,6 +77,7 @@ class LinearQAgent:
         target_every: int = 1,
         nlms: bool = False,
         nlms_eps: float = 1.0,
+        least_squares: LeastSquaresSettings | None = None,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -86,8 +89,13 @@ class LinearQAgent:
         self.features.n_features(self.n_nodes)  # checks c and s against N
         if target not in MAX_FROM:
             raise ValueError(f"target must be one of {sorted(MAX_FROM)}, got {target!r}")
-        if update not in ("sequential", "mean"):
-            raise ValueError(f"update must be 'sequential' or 'mean', got {update!r}")
+        if update not in ("sequential", "mean", "least_squares"):
+            raise ValueError(
+                f"update must be 'sequential', 'mean' or 'least_squares', got {update!r}"
+            )
+        if (update == "least_squares") != (least_squares is not None):
+            raise ValueError("update 'least_squares' and its settings go together")
+        self.solver = None if least_squares is None else LeastSquaresLearner(least_squares)
         self.alpha, self.gamma = alpha, gamma
         self.rng = rng
         self.update_rule = update
@@ -146,6 +154,8 @@ class LinearQAgent:
         """
         if self._opts[2].shape[0] != 1:
             raise RuntimeError("an agent of a Readouts group learns through Readouts.learn")
+        if self.solver is not None:
+            return self._solve(memory)
         index = memory.sample_indices(self.rng, batch)
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
@@ -156,11 +166,20 @@ class LinearQAgent:
                         self._opts[-1][self._row], self._scratch)  # fmt: skip
         return all_finite(self.weights)
 
+    def _solve(self, memory: ReplayMemory) -> bool:
+        """The least-squares readout's turn (:mod:`labrl.least_squares`); False if diverged."""
+        t = self._row
+        self.solver.learn(memory, self.weights, self.gamma, self._opts[4][t], self._opts[5][t],
+                          self.features.bias)  # fmt: skip
+        return all_finite(self.weights)
+
     def learner_state(self) -> dict[str, Any]:
         """What ``--resume`` needs beyond the weights: the minibatch count, w~ and the features."""
         state: dict[str, Any] = {"updates": self.updates, "features": self.features.state()}
         if self.target != "live":
             state["target_weights"] = self.target_weights
+        if self.solver is not None:
+            state["least_squares"] = self.solver.state()
         return state
 
     def load_learner_state(self, state: dict[str, Any] | None) -> None:
@@ -179,6 +198,8 @@ class LinearQAgent:
             self._identity = features.is_identity
         if self.target != "live":
             self._opts[1][self._row] = state["target_weights"]
+        if self.solver is not None and "least_squares" in state:
+            self.solver.load_state(state["least_squares"])
 
 
 class Readouts:
@@ -199,7 +220,8 @@ class Readouts:
         capacity: replay memory per trial, transitions.
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
-        target, target_every, nlms, nlms_eps: as :class:`LinearQAgent`, for every trial.
+        target, target_every, nlms, nlms_eps, least_squares: as :class:`LinearQAgent`, for
+            every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -219,6 +241,7 @@ class Readouts:
         nlms: bool = False,
         nlms_eps: float = 1.0,
         node_levels: np.ndarray | None = None,
+        least_squares: LeastSquaresSettings | None = None,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -249,6 +272,7 @@ class Readouts:
                 target_every,
                 nlms,
                 nlms_eps,
+                least_squares,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip
@@ -265,6 +289,8 @@ class Readouts:
         """One minibatch of Eq. (4) for each of ``trials`` (ascending); returns those whose
         weights became non-finite."""
         index, bank, w = self._index, self.bank, self.weights
+        if self.update_rule == "least_squares":
+            return [i for i in trials if not self.agents[i]._solve(self.memories[i])]
         for i in trials:
             index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
         if self.update_rule == "sequential":
