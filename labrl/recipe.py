@@ -167,12 +167,23 @@ class AgentSection(Section):
     readout_probes: int = Field(
         256, ge=2, le=100_000, description="random inputs whose responses give c (and sigma)"
     )
-    update: Literal["sequential", "mean", "target", "double"] = Field(
+    update: Literal["sequential", "mean", "target", "double", "lstdq", "fqi"] = Field(
         "sequential",
         description="sequential: Eq. (4) per sample, as the weights stand (the paper's); mean: "
         "one averaged step per minibatch; target: Eq. (4) per sample with the max term from "
         "target weights copied every target_every minibatches; double: Double Q, the argmax by "
-        "the live weights, its value by the target weights",
+        "the live weights, its value by the target weights; lstdq: LSTD-Q on the replay memory "
+        "every solve_every steps; fqi: fitted Q iteration with ridge, as often "
+        "(labrl/least_squares.py)",
+    )
+    solve_every: int = Field(
+        2000, ge=1, le=10_000_000, description="lstdq/fqi: environment steps between solves"
+    )
+    ridge: float = Field(
+        10.0, gt=0, description="lstdq/fqi: lambda added to the diagonal, units of sum x x^T"
+    )
+    solve_rounds: int = Field(
+        3, ge=1, le=10_000, description="lstdq: LSPI rounds per solve; fqi: fitted iterations"
     )
     target_every: int = Field(
         100, ge=1, le=10_000_000, description="minibatches between target-weight refreshes, K"

@@ -19,6 +19,7 @@ from labrl.agent import LinearQAgent, initial_weights
 from labrl.backend import ReservoirBackend, get_backend
 from labrl.encoding import InputEncoder, make_mask, observation_bounds
 from labrl.errors import InputError
+from labrl.least_squares import LeastSquaresSettings
 from labrl.readout import (
     PROBE_STREAM,
     NodeCenter,
@@ -100,8 +101,10 @@ def trial_recipe(recipe: Recipe, seed: int) -> Recipe:
 
 #: agent.update -> the kernel's update rule and where Eq. (4)'s max term takes its weights
 UPDATE_RULE = {"sequential": "sequential", "mean": "mean", "target": "sequential",
-               "double": "sequential"}  # fmt: skip
-MAX_TERM = {"sequential": "live", "mean": "live", "target": "target", "double": "double"}
+               "double": "sequential", "lstdq": "least_squares",
+               "fqi": "least_squares"}  # fmt: skip
+MAX_TERM = {"sequential": "live", "mean": "live", "target": "target", "double": "double",
+            "lstdq": "live", "fqi": "live"}  # fmt: skip
 
 
 def n_features(recipe: Recipe, n_nodes: int) -> int:
@@ -128,13 +131,18 @@ def make_learner(
 
 
 def learner_options(recipe: Recipe) -> dict[str, Any]:
-    """The Eq. (4) variant of ``agent.update`` and ``agent.nlms`` as the agent's keywords."""
+    """The Eq. (4) variant of ``agent.update`` and ``agent.nlms`` (or the least-squares
+    learner of ``lstdq``/``fqi``) as the agent's keywords."""
     ag = recipe.agent
+    least_squares = None
+    if UPDATE_RULE[ag.update] == "least_squares":
+        least_squares = LeastSquaresSettings(ag.update, ag.solve_every, ag.ridge, ag.solve_rounds)
     return {
         "target": MAX_TERM[ag.update],
         "target_every": ag.target_every,
         "nlms": ag.nlms,
         "nlms_eps": ag.nlms_eps,
+        "least_squares": least_squares,
     }
 
 
