@@ -61,6 +61,7 @@ class LinearQAgent:
         nlms: normalised step alpha / (nlms_eps + ||x||^2).
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
         least_squares: with update "least_squares", what :mod:`labrl.least_squares` solves.
+        alpha_decay: tau > 0: the step after n minibatches is alpha / (1 + n / tau); 0: alpha.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -78,6 +79,7 @@ class LinearQAgent:
         nlms: bool = False,
         nlms_eps: float = 1.0,
         least_squares: LeastSquaresSettings | None = None,
+        alpha_decay: int = 0,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -96,7 +98,7 @@ class LinearQAgent:
         if (update == "least_squares") != (least_squares is not None):
             raise ValueError("update 'least_squares' and its settings go together")
         self.solver = None if least_squares is None else LeastSquaresLearner(least_squares)
-        self.alpha, self.gamma = alpha, gamma
+        self.alpha, self.gamma, self.alpha_decay = alpha, gamma, alpha_decay
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -127,6 +129,13 @@ class LinearQAgent:
     def updates(self) -> int:
         """Minibatches of Eq. (4) applied so far."""
         return int(self._opts[2][self._row])
+
+    def step_size(self) -> float:
+        """alpha / (1 + n / tau) after n = :attr:`updates` minibatches (``alpha_decay`` tau),
+        else alpha."""
+        return (
+            self.alpha / (1.0 + self.updates / self.alpha_decay) if self.alpha_decay else self.alpha
+        )
 
     def _features_of(self, v: np.ndarray) -> np.ndarray:
         """x(v) with the kernel's own centre and scale rows (no allocation per step)."""
@@ -160,9 +169,9 @@ class LinearQAgent:
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
             sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
-                                   self.alpha, self.gamma, self._opts)  # fmt: skip
+                                   self.step_size(), self.gamma, self._opts)  # fmt: skip
         else:
-            mean_update(self.weights, memory.trial_arrays(), index, self.alpha, self.gamma,
+            mean_update(self.weights, memory.trial_arrays(), index, self.step_size(), self.gamma,
                         self._opts[-1][self._row], self._scratch)  # fmt: skip
         return all_finite(self.weights)
 
@@ -220,8 +229,8 @@ class Readouts:
         capacity: replay memory per trial, transitions.
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
-        target, target_every, nlms, nlms_eps, least_squares: as :class:`LinearQAgent`, for
-            every trial.
+        target, target_every, nlms, nlms_eps, least_squares, alpha_decay: as
+            :class:`LinearQAgent`, for every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -242,6 +251,7 @@ class Readouts:
         nlms_eps: float = 1.0,
         node_levels: np.ndarray | None = None,
         least_squares: LeastSquaresSettings | None = None,
+        alpha_decay: int = 0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -273,6 +283,7 @@ class Readouts:
                 nlms,
                 nlms_eps,
                 least_squares,
+                alpha_decay,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip
@@ -302,9 +313,15 @@ class Readouts:
                 self._threads = self._threads or numba.get_num_threads()
                 if self._threads > 1:
                     update = sequential_update_many_parallel
-            update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
+            if self.agents[0].alpha_decay:  # each trial's step from its own minibatch count
+                for i in learners:
+                    update(w, bank.arrays(), index, learners[learners == i],
+                           self.agents[i].step_size(), self.gamma, self._opts)  # fmt: skip
+            else:
+                update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:
-                mean_update(w[i], self.memories[i].trial_arrays(), index[i], self.alpha,
+                mean_update(w[i], self.memories[i].trial_arrays(), index[i],
+                            self.agents[i].step_size(),
                             self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
         return [i for i in trials if not all_finite(w[i])]
