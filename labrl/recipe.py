@@ -147,6 +147,13 @@ class AgentSection(Section):
 
     alpha: float = Field(4.0e-4, gt=0, le=10, description="step size of Eq. (4)")
     gamma: float = Field(0.995, ge=0, le=1, description="discount rate of Eq. (4)")
+    alpha_decay: int = Field(
+        0,
+        ge=0,
+        le=10**12,
+        description="tau, minibatches: the step after n minibatches is alpha / (1 + n / tau) "
+        "(0: a constant alpha, the paper's)",
+    )
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
     learn_start: int | None = Field(

@@ -143,6 +143,7 @@ def learner_options(recipe: Recipe) -> dict[str, Any]:
         "nlms": ag.nlms,
         "nlms_eps": ag.nlms_eps,
         "least_squares": least_squares,
+        "alpha_decay": ag.alpha_decay,
     }
 
 
