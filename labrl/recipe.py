@@ -147,13 +147,8 @@ class AgentSection(Section):
 
     alpha: float = Field(4.0e-4, gt=0, le=10, description="step size of Eq. (4)")
     gamma: float = Field(0.995, ge=0, le=1, description="discount rate of Eq. (4)")
-    alpha_decay: int = Field(
-        0,
-        ge=0,
-        le=10**12,
-        description="tau, minibatches: the step after n minibatches is alpha / (1 + n / tau) "
-        "(0: a constant alpha, the paper's)",
-    )
+    alpha_decay: int = Field(0, ge=0, description="tau: step alpha / (1 + n / tau) after n "
+                             "minibatches (0: a constant alpha, the paper's)")  # fmt: skip
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
     learn_start: int | None = Field(
@@ -179,19 +174,12 @@ class AgentSection(Section):
         description="sequential: Eq. (4) per sample, as the weights stand (the paper's); mean: "
         "one averaged step per minibatch; target: Eq. (4) per sample with the max term from "
         "target weights copied every target_every minibatches; double: Double Q, the argmax by "
-        "the live weights, its value by the target weights; lstdq: LSTD-Q on the replay memory "
-        "every solve_every steps; fqi: fitted Q iteration with ridge, as often "
-        "(labrl/least_squares.py)",
+        "the live weights, its value by the target weights; lstdq, fqi: LSTD-Q or fitted Q "
+        "iteration on the replay memory every solve_every steps (labrl/least_squares.py)",
     )
-    solve_every: int = Field(
-        2000, ge=1, le=10_000_000, description="lstdq/fqi: environment steps between solves"
-    )
-    ridge: float = Field(
-        10.0, gt=0, description="lstdq/fqi: lambda added to the diagonal, units of sum x x^T"
-    )
-    solve_rounds: int = Field(
-        3, ge=1, le=10_000, description="lstdq: LSPI rounds per solve; fqi: fitted iterations"
-    )
+    solve_every: int = Field(2000, ge=1, description="lstdq/fqi: steps between solves")
+    ridge: float = Field(10.0, gt=0, description="lstdq/fqi: lambda, units of sum x x^T")
+    solve_rounds: int = Field(3, ge=1, description="LSPI rounds (lstdq) or iterations (fqi)")
     target_every: int = Field(
         100, ge=1, le=10_000_000, description="minibatches between target-weight refreshes, K"
     )
