@@ -20,6 +20,7 @@ import numba
 import numpy as np
 
 from labrl.features import NodeFeatures, apply_features
+from labrl.least_squares import LeastSquaresLearner, LeastSquaresSettings
 from labrl.replay import ReplayBank, ReplayMemory
 from labrl.update_kernel import (
     MAX_FROM,
@@ -60,6 +61,8 @@ class LinearQAgent:
         target_every: K, minibatches between refreshes of w~ (before minibatch 0, K, 2K...).
         nlms: normalised step alpha / (nlms_eps + ||x||^2).
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
+        least_squares: with update "least_squares", what :mod:`labrl.least_squares` solves.
+        alpha_decay: tau > 0: the step after n minibatches is alpha / (1 + n / tau); 0: alpha.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -76,6 +79,8 @@ class LinearQAgent:
         target_every: int = 1,
         nlms: bool = False,
         nlms_eps: float = 1.0,
+        least_squares: LeastSquaresSettings | None = None,
+        alpha_decay: int = 0,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -87,9 +92,14 @@ class LinearQAgent:
         self.features.n_features(self.n_nodes)  # checks c and s against N
         if target not in MAX_FROM:
             raise ValueError(f"target must be one of {sorted(MAX_FROM)}, got {target!r}")
-        if update not in ("sequential", "mean"):
-            raise ValueError(f"update must be 'sequential' or 'mean', got {update!r}")
-        self.alpha, self.gamma = alpha, gamma
+        if update not in ("sequential", "mean", "least_squares"):
+            raise ValueError(
+                f"update must be 'sequential', 'mean' or 'least_squares', got {update!r}"
+            )
+        if (update == "least_squares") != (least_squares is not None):
+            raise ValueError("update 'least_squares' and its settings go together")
+        self.solver = None if least_squares is None else LeastSquaresLearner(least_squares)
+        self.alpha, self.gamma, self.alpha_decay = alpha, gamma, alpha_decay
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -121,6 +131,13 @@ class LinearQAgent:
         """Minibatches of Eq. (4) applied so far."""
         return int(self._opts[2][self._row])
 
+    def step_size(self) -> float:
+        """alpha / (1 + n / tau) after n = :attr:`updates` minibatches (``alpha_decay`` tau),
+        else alpha."""
+        return (
+            self.alpha / (1.0 + self.updates / self.alpha_decay) if self.alpha_decay else self.alpha
+        )
+
     def _features_of(self, v: np.ndarray) -> np.ndarray:
         """x(v) with the kernel's own centre and scale rows (no allocation per step)."""
         if self._identity:
@@ -147,14 +164,23 @@ class LinearQAgent:
         """
         if self._opts[2].shape[0] != 1:
             raise RuntimeError("an agent of a Readouts group learns through Readouts.learn")
+        if self.solver is not None:
+            return self._solve(memory)
         index = memory.sample_indices(self.rng, batch)
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
             sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
-                                   self.alpha, self.gamma, self._opts)  # fmt: skip
+                                   self.step_size(), self.gamma, self._opts)  # fmt: skip
         else:
-            mean_update(self.weights, memory.trial_arrays(), index, self.alpha, self.gamma,
+            mean_update(self.weights, memory.trial_arrays(), index, self.step_size(), self.gamma,
                         self._opts[-1][self._row], self._scratch)  # fmt: skip
+        return all_finite(self.weights)
+
+    def _solve(self, memory: ReplayMemory) -> bool:
+        """The least-squares readout's turn (:mod:`labrl.least_squares`); False if diverged."""
+        t = self._row
+        self.solver.learn(memory, self.weights, self.gamma, self._opts[4][t], self._opts[5][t],
+                          self.features.bias)  # fmt: skip
         return all_finite(self.weights)
 
     def learner_state(self) -> dict[str, Any]:
@@ -162,6 +188,8 @@ class LinearQAgent:
         state: dict[str, Any] = {"updates": self.updates, "features": self.features.state()}
         if self.target != "live":
             state["target_weights"] = self.target_weights
+        if self.solver is not None:
+            state["least_squares"] = self.solver.state()
         return state
 
     def load_learner_state(self, state: dict[str, Any] | None) -> None:
@@ -180,6 +208,8 @@ class LinearQAgent:
             self._identity = features.is_identity
         if self.target != "live":
             self._opts[1][self._row] = state["target_weights"]
+        if self.solver is not None and "least_squares" in state:
+            self.solver.load_state(state["least_squares"])
 
 
 class FasterUpdate:
@@ -236,7 +266,8 @@ class Readouts:
         capacity: replay memory per trial, transitions.
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
-        target, target_every, nlms, nlms_eps: as :class:`LinearQAgent`, for every trial.
+        target, target_every, nlms, nlms_eps, least_squares, alpha_decay: as
+            :class:`LinearQAgent`, for every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -256,6 +287,8 @@ class Readouts:
         nlms: bool = False,
         nlms_eps: float = 1.0,
         node_levels: np.ndarray | None = None,
+        least_squares: LeastSquaresSettings | None = None,
+        alpha_decay: int = 0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -286,6 +319,8 @@ class Readouts:
                 target_every,
                 nlms,
                 nlms_eps,
+                least_squares,
+                alpha_decay,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip
@@ -302,6 +337,8 @@ class Readouts:
         """One minibatch of Eq. (4) for each of ``trials`` (ascending); returns those whose
         weights became non-finite."""
         index, bank, w = self._index, self.bank, self.weights
+        if self.update_rule == "least_squares":
+            return [i for i in trials if not self.agents[i]._solve(self.memories[i])]
         for i in trials:
             index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
         if self.update_rule == "sequential":
@@ -315,9 +352,15 @@ class Readouts:
                     self._faster = (FasterUpdate(update, sequential_update_many_parallel)
                                     if threads else update)  # fmt: skip
                 update = self._faster
-            update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
+            if self.agents[0].alpha_decay:  # each trial's step from its own minibatch count
+                for i in learners:
+                    update(w, bank.arrays(), index, learners[learners == i],
+                           self.agents[i].step_size(), self.gamma, self._opts)  # fmt: skip
+            else:
+                update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:
-                mean_update(w[i], self.memories[i].trial_arrays(), index[i], self.alpha,
+                mean_update(w[i], self.memories[i].trial_arrays(), index[i],
+                            self.agents[i].step_size(),
                             self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
         return [i for i in trials if not all_finite(w[i])]

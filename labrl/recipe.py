@@ -147,6 +147,8 @@ class AgentSection(Section):
 
     alpha: float = Field(4.0e-4, gt=0, le=10, description="step size of Eq. (4)")
     gamma: float = Field(0.995, ge=0, le=1, description="discount rate of Eq. (4)")
+    alpha_decay: int = Field(0, ge=0, description="tau: step alpha / (1 + n / tau) after n "
+                             "minibatches (0: a constant alpha, the paper's)")  # fmt: skip
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
     learn_start: int | None = Field(
@@ -167,13 +169,17 @@ class AgentSection(Section):
     readout_probes: int = Field(
         256, ge=2, le=100_000, description="random inputs whose responses give c (and sigma)"
     )
-    update: Literal["sequential", "mean", "target", "double"] = Field(
+    update: Literal["sequential", "mean", "target", "double", "lstdq", "fqi"] = Field(
         "sequential",
         description="sequential: Eq. (4) per sample, as the weights stand (the paper's); mean: "
         "one averaged step per minibatch; target: Eq. (4) per sample with the max term from "
         "target weights copied every target_every minibatches; double: Double Q, the argmax by "
-        "the live weights, its value by the target weights",
+        "the live weights, its value by the target weights; lstdq, fqi: LSTD-Q or fitted Q "
+        "iteration on the replay memory every solve_every steps (labrl/least_squares.py)",
     )
+    solve_every: int = Field(2000, ge=1, description="lstdq/fqi: steps between solves")
+    ridge: float = Field(10.0, gt=0, description="lstdq/fqi: lambda, units of sum x x^T")
+    solve_rounds: int = Field(3, ge=1, description="LSPI rounds (lstdq) or iterations (fqi)")
     target_every: int = Field(
         100, ge=1, le=10_000_000, description="minibatches between target-weight refreshes, K"
     )
