@@ -224,7 +224,9 @@ def test_sigkill_at_any_moment_leaves_the_old_or_the_new_state(tmp_path):
     d.save_state({"n": 0, "w": np.zeros(300_000, np.int64), "rng": None})
     random.seed(0)
     seen, mid_write = [], 0
-    for _ in range(12):
+    # at least 12 kills, more on a slow or loaded machine until many landed inside a
+    # write and saves happened between them (what the test is for); at most 60
+    while len(seen) < 12 or (mid_write < 3 or seen[-1] <= 12) and len(seen) < 60:
         proc = subprocess.Popen(
             [sys.executable, "-c", WRITER, str(d.path)], stdout=subprocess.PIPE, text=True
         )
