@@ -26,6 +26,7 @@ gigabit Ethernet.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -65,9 +66,9 @@ class TimingProfile:
         if not self.link_bytes_per_s > 0:
             raise ValueError(f"timing {self.name}: link_bytes_per_s must be > 0")
 
-    @property
+    @functools.cached_property
     def active(self) -> bool:
-        """True when the profile adds any cost."""
+        """True when the profile adds any cost (asked for every message, so computed once)."""
         return self != TimingProfile(self.name)
 
     def transfer_s(self, n_bytes: int) -> float:
