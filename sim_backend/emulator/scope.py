@@ -58,6 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .noise import NoiseAhead
 from .optical_bench import OpticalBench, Play
 from .scpi import (
     Raw,
@@ -134,6 +135,9 @@ class ScopeInstrument(ScpiInstrument):
         self.record_max = int(record_max)
         self.record: Record | None = None
         self.missed_triggers = 0
+        #: The next acquisition's sample noise, drawn while the client is busy (.noise).
+        self.noise_ahead = NoiseAhead()
+        self._peek: np.random.Generator | None = None  # draws from a copy of the bench's state
         self._set_defaults()
         super().__init__()
         self.header_on = True
@@ -222,8 +226,7 @@ class ScopeInstrument(ScpiInstrument):
         )
         if edge is None:
             return False
-        jitter = float(self.optical_bench.rng.normal(0.0, self.optical_bench.trigger_jitter_s))
-        seed = int(self.optical_bench.rng.integers(0, 2**63 - 1))
+        jitter, seed = self._trigger_draws(self.optical_bench.rng)
         self.acq_events.append(Acq(play, edge + jitter, seed))
         self.num_acq += 1
         if self.acq_mode == "AVErage" and len(self.acq_events) < self.num_avg:
@@ -245,6 +248,25 @@ class ScopeInstrument(ScpiInstrument):
             self.ready_at = at + self.arming_time_s
             self.changed.notify_all()
         return True
+
+    def _trigger_draws(self, rng: np.random.Generator) -> tuple[float, int]:
+        """An acquisition's trigger jitter (s) and noise seed, drawn from ``rng`` in this order."""
+        jitter = float(rng.normal(0.0, self.optical_bench.trigger_jitter_s))
+        return jitter, int(rng.integers(0, 2**63 - 1))
+
+    def _draw_next_noise_ahead(self) -> None:
+        """Predict the next acquisition's noise seed (a copy of the bench's generator draws
+        what the trigger will) and have its record's noise drawn meanwhile."""
+        channel = self.data_source
+        if self.optical_bench.noise_volts(channel) <= 0:
+            return
+        rng = self.optical_bench.rng
+        peek = self._peek
+        if peek is None or type(peek.bit_generator) is not type(rng.bit_generator):
+            peek = self._peek = np.random.Generator(type(rng.bit_generator)())
+        peek.bit_generator.state = rng.bit_generator.state  # a copy: rng does not advance
+        _, seed = self._trigger_draws(peek)
+        self.noise_ahead.schedule((seed, channel, self.record_length))
 
     def _advance(self, now: float) -> None:
         """Catch up with a continuously playing AWG: it triggers as soon as the scope is READY."""
@@ -286,9 +308,8 @@ class ScopeInstrument(ScpiInstrument):
         acc = None
         for ev in record.events:
             t0_s = ev.t_trigger_s + record.xzero_s
-            if sigma > 0:
-                rng = np.random.default_rng([ev.seed, channel])
-                noise = rng.standard_normal(record.length, dtype=np.float32)
+            if sigma > 0:  # default_rng([seed, channel]) drawn, often ahead (.noise)
+                noise = self.noise_ahead.take((ev.seed, channel, record.length))
             else:
                 noise = np.zeros(0, dtype=np.float32)
             # the detector channel in one pass (record_kernel); None: the general path
@@ -325,6 +346,7 @@ class ScopeInstrument(ScpiInstrument):
         if n <= 0:
             raise ScpiError(-222, f"DATa:STARt {self.data_start} beyond the record ({rec.length})")
         codes = self.codes(rec, self.data_source)[start : start + n]
+        self._draw_next_noise_ahead()  # while the client reads this record and computes
         self.charge(self.timing.scope_record(n))
         if codes.dtype.kind in "iu":  # SAMple mode: already whole codes
             values = codes if self.byt_nr == 1 else codes.astype(np.int32) * 256
