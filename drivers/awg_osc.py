@@ -351,6 +351,7 @@ class AwgOscBackend(ReservoirBackend):
         self._opened = False
         self._closed = False
         self._buf = np.zeros(self.n_nodes * self.awg_spn, dtype=np.float32)
+        self._batch_buf: np.ndarray | None = None  # encode_batch's (segments, stride) samples
         self._template = np.zeros(0)
         #: Input segments the waveform holds (B of the last layout).
         self.capacity = 1
@@ -795,7 +796,10 @@ class AwgOscBackend(ReservoirBackend):
         return self._buf, over
 
     def encode_batch(self, U: np.ndarray) -> tuple[np.ndarray, int]:
-        """Inputs ``(k, N)`` -> the data of segments 0..k-1 with zero guards, and clip count."""
+        """Inputs ``(k, N)`` -> the data of segments 0..k-1 with zero guards, and clip count.
+
+        The samples are :meth:`Layout.batch_samples`'s, in a buffer reused between calls.
+        """
         x = np.asarray(U, dtype=np.float64) * self.samples_per_u
         if x.ndim != 2 or x.shape[1] != self.n_nodes:
             raise ValueError(f"U: expected shape (B, {self.n_nodes}), got {x.shape}")
@@ -803,7 +807,14 @@ class AwgOscBackend(ReservoirBackend):
             raise ValueError("U: contains NaN or infinity")
         over = int(np.count_nonzero(np.abs(x) > 1.0)) * self.awg_spn
         np.clip(x, -1.0, 1.0, out=x)
-        return self.layout.batch_samples(np.repeat(x, self.awg_spn, axis=1)), over
+        lay, k = self.layout, x.shape[0]
+        rows = max(k, self.capacity)
+        buf = self._batch_buf
+        if buf is None or buf.shape[0] < rows or buf.shape[1] != lay.stride:
+            # the layout's segments with their zero guards (Layout.batch_samples), reused
+            buf = self._batch_buf = np.zeros((rows, lay.stride), dtype=np.float32)
+        buf[:k, : lay.data_len].reshape(k, self.n_nodes, self.awg_spn)[:] = x[:, :, None]
+        return buf.reshape(-1)[: lay.batch_len(k)], over
 
     def play_and_capture(self, data: np.ndarray, t: dict[str, float] | None = None) -> np.ndarray:
         """Upload the data region, arm, trigger, wait and fetch one record (volts)."""

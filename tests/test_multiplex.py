@@ -199,3 +199,16 @@ def test_settle_time_and_step_analysis_on_synthetic_steps():
     assert step_v == pytest.approx(0.28, rel=0.02)
     exact = settle_time(np.exp(-t / tau), 0.0, 0.5 * noise_v / 0.28, 14)
     assert abs(settled - exact) <= 2
+
+
+def test_encoded_segments_are_the_layouts_samples_for_any_number_of_rows(emu):
+    with make_backend(emu) as backend:
+        U = inputs(backend, 4, seed=1) * 1.5  # some samples clipped
+        backend.respond_batch(U)
+        lay = backend.layout
+        for k in (4, 1, 3):  # fewer rows after more: nothing of the earlier rows remains
+            data, clipped = backend.encode_batch(U[:k])
+            x = U[:k] * backend.samples_per_u
+            want = lay.batch_samples(np.repeat(np.clip(x, -1, 1), backend.awg_spn, axis=1))
+            assert data.dtype == np.float32 and np.array_equal(data, want)
+            assert clipped == np.count_nonzero(np.abs(x) > 1) * backend.awg_spn > 0
