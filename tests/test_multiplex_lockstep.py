@@ -185,3 +185,23 @@ def test_without_noise_the_group_gives_each_trial_its_episodes_alone(tmp_path):
         group_steps = steps(tmp_path / "group", seed)
         assert group_steps == steps(tmp_path / "alone", seed)
         assert sum(int(n) for _, n in group_steps) > 64 + 100  # learned for 100+ steps
+
+
+def test_a_group_on_instruments_updates_on_one_numba_thread():
+    """The round trip and the training loop take turns: Eq. (4) of an instrument group runs on
+    one thread (OpenMP's would spin on the emulator's cores); a simulated group keeps its share."""
+    import numba
+
+    from labrl.recipe import load_recipe
+    from labrl.sweep.trial import update_threads
+    from labrl.trial import make_backend
+
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # the worker's share: all cores
+    before = numba.get_num_threads()
+    instruments = make_backend(load_recipe(RECIPE), trial_seeds=[0, 1])  # not opened
+    simulated = make_backend(load_recipe(LAB_CONFIGS / "cartpole_sim.yaml"), trial_seeds=[0, 1])
+    with update_threads(instruments) as n:
+        assert n == 1 == numba.get_num_threads()
+    assert numba.get_num_threads() == before
+    with update_threads(simulated) as n:
+        assert n == before == numba.get_num_threads()

@@ -11,8 +11,10 @@ with its message.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -142,9 +144,35 @@ def _train_group(
     from labrl.loop import train_trials
 
     def body(backend: Any, dirs: list[RunDirectory], on_episode: Any) -> list[dict[str, Any]]:
-        return train_trials(recipes, backend, dirs, on_episode=on_episode, resume=resume)
+        with update_threads(backend):
+            return train_trials(recipes, backend, dirs, on_episode=on_episode, resume=resume)
 
     return run_group(recipes, run_dirs, body)
 
 
-__all__ = ["prepare_run_dir", "run_trial", "run_trials_lockstep"]
+@contextlib.contextmanager
+def update_threads(backend: Any) -> Iterator[int]:
+    """numba's threads for a group's Eq. (4): one on a backend that drives instruments.
+
+    An instrument step is a round trip, then the training loop, in turn (the
+    next input needs the updated weights), so threads could only split
+    Eq. (4), a small share of the step (about 0.06 ms per trial of 0.5 or
+    more); and numba's OpenMP threads spin between parallel updates, on the
+    cores the instruments' software or the emulator need for the round trip
+    (docs/instrument_timing.md). Other backends keep the worker's share of
+    the cores. Yields the number of threads in force; restores them after.
+    """
+    import numba
+
+    before = numba.get_num_threads()
+    if not backend.resources():
+        yield before
+        return
+    numba.set_num_threads(1)
+    try:
+        yield 1
+    finally:
+        numba.set_num_threads(before)
+
+
+__all__ = ["prepare_run_dir", "run_trial", "run_trials_lockstep", "update_threads"]
