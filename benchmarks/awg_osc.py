@@ -109,12 +109,15 @@ def lockstep_split(
     Returns ms per global step: ``step_ms`` in all, ``respond_ms`` in
     ``respond_batch`` (the round trip of all trials' segments), ``rest_ms`` the
     training loop's share (env steps, Eq. (3)-(4), records) and
-    ``rest_per_trial_ms``; ``steps`` counts the global steps. In this process
-    (numba's threads: as it is set), run directories under ``out_dir``.
+    ``rest_per_trial_ms``; ``steps`` counts the global steps. In this process,
+    with numba's threads as a sweep's group has them
+    (:func:`labrl.sweep.trial.update_threads`: one on the instruments), run
+    directories under ``out_dir``.
     """
     from labrl.loop import make_backend, train_trials, trial_recipe
     from labrl.recipe import load_recipe
     from labrl.runs import RunDirectory
+    from labrl.sweep.trial import update_threads
 
     root = Path(__file__).resolve().parents[1]
     recipe = load_recipe(
@@ -141,7 +144,8 @@ def lockstep_split(
 
         backend.respond_batch = timed
         t0 = time.perf_counter()
-        train_trials([trial_recipe(recipe, s) for s in seeds], backend, dirs)
+        with update_threads(backend):
+            train_trials([trial_recipe(recipe, s) for s in seeds], backend, dirs)
         wall = time.perf_counter() - t0
     steps = max(spent[1], 1)
     rest = (wall - spent[0]) / steps * 1e3
