@@ -155,12 +155,13 @@ def update_threads(backend: Any) -> Iterator[int]:
     """numba's threads for a group's Eq. (4): one on a backend that drives instruments.
 
     An instrument step is a round trip, then the training loop, in turn (the
-    next input needs the updated weights), so threads could only split
-    Eq. (4), a small share of the step (about 0.06 ms per trial of 0.5 or
-    more); and numba's OpenMP threads spin between parallel updates, on the
-    cores the instruments' software or the emulator need for the round trip
-    (docs/instrument_timing.md). Other backends keep the worker's share of
-    the cores. Yields the number of threads in force; restores them after.
+    next input needs the updated weights). Between parallel updates numba's
+    OpenMP threads spin, that is through the round trip, on the cores the
+    emulator or the instruments' software need: Eq. (4) of ten trials with a
+    4 ms pause between updates took about 3x the CPU on two threads and was
+    slower, not faster (docs/instrument_timing.md). Other backends keep the
+    worker's share of the cores. Yields the number of threads in force;
+    restores them after.
     """
     import numba
 
