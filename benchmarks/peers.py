@@ -55,7 +55,6 @@ import json
 import math
 import os
 import platform
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -478,8 +477,9 @@ def n_actions(env_id: str) -> int:
 
 
 def labrl_command() -> list[str]:
-    exe = shutil.which("labrl")
-    return [exe] if exe else [sys.executable, "-c", "from labrl.cli import main; main()"]
+    """labrl's CLI on this interpreter (not whichever ``labrl`` is first on PATH: that may be
+    another checkout's)."""
+    return [sys.executable, "-c", "from labrl.cli import main; main()"]
 
 
 def labrl_available(recipe: Path) -> str | None:
