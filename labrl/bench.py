@@ -81,11 +81,13 @@ def agent_update_figure(
     an 8-bit ADC's 256 levels (as ``sim`` does: ``agent.update_us.codes``).
     """
     from labrl.agent import LinearQAgent, initial_weights
+    from labrl.recipe import load_recipe
     from labrl.replay import ReplayMemory
-    from sim_backend.elm import adc_output_levels
+    from labrl.trial import make_backend
 
     rng = np.random.default_rng(0)
-    levels = adc_output_levels(8)  # sim's 8-bit ADC, exactly affine in float32
+    with make_backend(load_recipe(None, [])) as sim:
+        levels = sim.node_levels  # sim's 8-bit ADC, exactly affine in float32
     memory = ReplayMemory(4000, n_nodes, node_levels=levels if codes else None)
 
     def vector() -> np.ndarray:

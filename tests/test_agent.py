@@ -11,10 +11,10 @@ from labrl.update_kernel import (
     all_finite,
     mean_update,
     options,
-    reference_sequential_update,
     sequential_update,
     sequential_update_many,
 )
+from labrl.update_reference import reference_sequential_update
 
 SCRATCH = np.zeros((2, 600), np.float32)  # the kernels' decoded rows (unused for float32)
 

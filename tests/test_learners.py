@@ -16,7 +16,8 @@ from labrl import state_file
 from labrl.agent import LinearQAgent, Readouts
 from labrl.features import NodeFeatures, apply_features
 from labrl.replay import ReplayMemory
-from labrl.update_kernel import options, reference_update, sequential_update_many
+from labrl.update_kernel import options, sequential_update_many
+from labrl.update_reference import reference_update
 from tests.test_agent import memory_with
 
 N = 60

@@ -209,3 +209,22 @@ def test_a_lockstep_group_through_train_trials_equals_the_trials_alone(tmp_path)
         )
         assert alone.run_dir.returns().tolist() == d.returns().tolist()
         assert d.read_summary()["status"] == "completed"
+
+
+def test_a_sigterm_whose_exception_python_drops_still_ends_the_run():
+    """SIGTERM landing in a __del__ (as in numba's compiler): Python drops the Interrupted
+    raised there; the check the run calls at every episode end raises it again."""
+    import os
+    import signal
+
+    from labrl.lifecycle import Interrupted, sigterm_as_interrupt
+
+    class KilledWhileFreed:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler runs here, its raise is dropped
+
+    with sigterm_as_interrupt() as check:
+        check()  # nothing received yet
+        KilledWhileFreed()
+        with pytest.raises(Interrupted, match="signal 15"):
+            check()

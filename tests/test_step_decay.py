@@ -8,7 +8,7 @@ from labrl.agent import LinearQAgent, Readouts
 from labrl.features import NodeFeatures
 from labrl.recipe import load_recipe
 from labrl.trial import Seeds, make_learner
-from labrl.update_kernel import reference_update
+from labrl.update_reference import reference_update
 from tests.test_agent import memory_with
 
 N = 20
