@@ -353,9 +353,10 @@ class Readouts:
                                     if threads else update)  # fmt: skip
                 update = self._faster
             if self.agents[0].alpha_decay:  # each trial's step from its own minibatch count
-                for i in learners:
-                    update(w, bank.arrays(), index, learners[learners == i],
-                           self.agents[i].step_size(), self.gamma, self._opts)  # fmt: skip
+                for i in learners:  # one trial per call: no threads to choose between
+                    sequential_update_many(w, bank.arrays(), index, self._all[i : i + 1],
+                                           self.agents[i].step_size(), self.gamma,
+                                           self._opts)  # fmt: skip
             else:
                 update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:

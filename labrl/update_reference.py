@@ -1,33 +1,11 @@
-"""Plain float64 numpy versions of the compiled Eq. (4) kernels of
+"""A plain float64 numpy version of the compiled Eq. (4) kernels of
 :mod:`labrl.update_kernel`, for tests: the same updates sample by sample, in
-float64, on decoded node rows."""
+float64, on decoded node rows (with the defaults: the paper's
+``sequential_update``)."""
 
 from __future__ import annotations
 
 import numpy as np
-
-
-def reference_sequential_update(
-    weights: np.ndarray,
-    v: np.ndarray,
-    action: np.ndarray,
-    reward: np.ndarray,
-    v_next: np.ndarray,
-    terminated: np.ndarray,
-    index: np.ndarray,
-    alpha: float,
-    gamma: float,
-) -> np.ndarray:
-    """Plain float64 numpy version of ``sequential_update`` (for tests) on decoded rows
-    ``v``/``v_next`` (M, N) per transition; returns new weights."""
-    w = weights.astype(np.float64)
-    for k in index:
-        target = float(reward[k])
-        if not terminated[k]:
-            target += gamma * float(np.max(w @ v_next[k].astype(np.float64)))
-        a = int(action[k])
-        w[a] += alpha * (target - w[a] @ v[k].astype(np.float64)) * v[k]
-    return w
 
 
 def reference_update(

@@ -14,7 +14,7 @@ from labrl.update_kernel import (
     sequential_update,
     sequential_update_many,
 )
-from labrl.update_reference import reference_sequential_update
+from labrl.update_reference import reference_update
 
 SCRATCH = np.zeros((2, 600), np.float32)  # the kernels' decoded rows (unused for float32)
 
@@ -51,7 +51,7 @@ def test_compiled_sequential_update_equals_plain_sequential(n_actions):
     w = initial_weights(rng, n_actions, 600)
     idx = rng.integers(0, m.size, 256)
     args = (m.v, m.action, m.reward, m.v_next, m.terminated, idx, 4e-4, 0.995)
-    ref = reference_sequential_update(w, *args)
+    ref = reference_update(w, *args)  # the paper's Eq. (4) with its defaults
     got = w.copy()
     sequential_update(got, m.trial_arrays(), idx, 4e-4, 0.995, SCRATCH)  # the generic kernel
     assert np.abs(got - w).max() > 1e-3  # it did move
