@@ -15,6 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from labrl.cli import app
+from labrl.errors import LockedError
 from labrl.recipe import load_recipe
 from labrl.sweep import plan_sweep, run_sweep
 from labrl.sweep import trial as trial_module
@@ -136,6 +137,40 @@ def test_a_lockstep_group_keeps_finished_trials_and_resumes_the_others(tmp_path,
     assert {s: episodes(out / "trials" / f"base-seed{s}") for s in range(3)} == first
     assert sorted(r["seed"] for r in rows(out)) == ["0", "1", "2"]
     assert all((out / "trials" / f"base-seed{s}" / "summary.json").is_file() for s in range(3))
+
+
+def test_a_trial_another_process_owns_is_refused_not_deleted(tmp_path):
+    """A sweep that would start a trial afresh while another process owns its run
+    directory (say ``labrl run --resume`` on it) records a failed row and deletes
+    nothing; once the owner is gone, the trial starts afresh."""
+    out = tmp_path / "s"
+    plan = plan_sweep(None, [], out, trials=1, sets=SETS, episodes=2)
+    spec = plan.trials[0]
+    rec = load_recipe(spec.recipe, spec.overrides)
+    assert trial_module.run_trial(spec)["status"] == "completed"
+    rd = trial_module.RunDirectory(Path(spec.run_dir))
+    before = sorted(p.relative_to(rd.path) for p in rd.path.rglob("*"))
+    owner = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from labrl.runs import RunDirectory; "
+         f"d = RunDirectory({str(rd.path)!r}); held = d.owned(); held.__enter__(); print('owned', "
+         "flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert owner.stdout.readline().strip() == "owned"
+        spec.fresh = True  # a failed last attempt: the sweep would start over
+        with pytest.raises(LockedError, match="run directory"):
+            trial_module.prepare_run_dir(rec, spec)
+        row = trial_module.run_trial(spec)
+        assert row["status"] == "failed" and "LockedError" in row["message"]
+        assert sorted(p.relative_to(rd.path) for p in rd.path.rglob("*")) == before
+    finally:
+        owner.stdin.close()
+        owner.wait(timeout=30)
+    rd2, found = trial_module.prepare_run_dir(rec, spec)
+    assert found == trial_module.START and not (rd2.path / "episodes.csv").exists()
+    left = sorted(p.name for p in rd2.path.rglob("*"))
+    assert left == ["checkpoints", "lock", "recipe.yaml", "state"]
 
 
 def test_prepare_run_dir_keeps_resumes_or_restarts(tmp_path):

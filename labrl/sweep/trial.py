@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from labrl.lifecycle import Outcome, run_group, run_with_cleanup
+from labrl.locks import run_lock
 from labrl.recipe import Recipe, load_recipe
 from labrl.runs import RunDirectory
 from labrl.sweep.ledger import failed_row, trial_row
@@ -34,26 +35,46 @@ def prepare_run_dir(recipe: Recipe, spec: TrialSpec) -> tuple[RunDirectory, str]
     ``DONE``: it holds this recipe and a completed summary of all its episodes
     (the trial finished before the sweep was killed); ``RESUME``: it holds this
     recipe and a saved state (a killed attempt); ``START``: anything else (no
-    directory, another recipe, or the last attempt failed), made afresh.
+    directory, another recipe, or the last attempt failed), made afresh. The
+    directory is judged and cleared under its run lock, so a run another
+    process owns (``labrl run --resume`` on a trial) is refused, not deleted.
+
+    Raises:
+        LockedError: another process owns the trial's run directory.
     """
     rd = RunDirectory(Path(spec.run_dir))
-    same = rd.recipe_path.is_file() and rd.recipe_path.read_text() == recipe.to_yaml()
-    if same and not spec.fresh:
-        summary = rd.read_summary()
-        if summary.get("status") == "completed" and summary.get("episodes") == recipe.run.episodes:
-            return rd, DONE
-        if rd.load_state() is not None:
-            return rd, RESUME
-    _start_afresh(rd, recipe)
+    if not rd.path.exists():
+        _start_afresh(rd, recipe)
+        return rd, START
+    with rd.owned():
+        same = rd.recipe_path.is_file() and rd.recipe_path.read_text() == recipe.to_yaml()
+        if same and not spec.fresh:
+            summary = rd.read_summary()
+            if summary.get("status") == "completed" and summary.get("episodes") == (
+                recipe.run.episodes
+            ):
+                return rd, DONE
+            if rd.load_state() is not None:
+                return rd, RESUME
+        _start_afresh(rd, recipe)
     return rd, START
 
 
 def _start_afresh(rd: RunDirectory, recipe: Recipe) -> None:
-    """An empty run directory holding only the trial's recipe.yaml."""
+    """An empty run directory holding only the trial's recipe.yaml (and the run lock
+    ``state/lock``, which the caller holds if the directory existed)."""
+    lock = run_lock(rd.path).path
     if rd.path.exists():
-        shutil.rmtree(rd.path)
-    (rd.path / "checkpoints").mkdir(parents=True)
-    (rd.path / "state").mkdir()
+        state = [*lock.parent.iterdir()] if lock.parent.is_dir() else []
+        for entry in [*rd.path.iterdir(), *state]:
+            if entry in (lock, lock.parent):
+                continue
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+    (rd.path / "checkpoints").mkdir(parents=True, exist_ok=True)
+    (rd.path / "state").mkdir(exist_ok=True)
     rd.write_recipe(recipe.to_yaml())
 
 
