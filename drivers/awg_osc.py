@@ -40,6 +40,9 @@ averaged, then normalised to the fraction of the MZM's peak transmission,
 ``(volts - dark) / peak`` (cos^2 in [0, 1] plus noise, the scale of
 :mod:`labrl.backend`), with
 ``peak``/``dark`` from the calibration or the nominal ``peak_volts``/``dark_volts``.
+That map is applied to the sum of the node's scope codes on a grid exact in
+float32 (:mod:`drivers.node_grid`, within half a grid step and 0.2 % of it),
+so the replay memory keeps each node state as a uint16 code (``node_levels``).
 
 Limits. ``amplitude_vpp`` and ``awg.sample_rate_hz`` are validated against
 :data:`labrl.instrument_limits.AWG_LIMITS` and ``amplitude_vpp`` against the
@@ -92,6 +95,7 @@ from pydantic_core import PydanticCustomError
 from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A, OFF_VERIFY_TIMEOUT_S, SAMPLE_RATE_HZ
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
 from drivers.dpo72304sx import DPO72304SX
+from drivers.node_grid import NodeGrid, node_grid
 from drivers.scpi import ConnectionLost, InstrumentTimeout, ScpiError
 from drivers.waveform import (
     Layout,
@@ -352,6 +356,8 @@ class AwgOscBackend(ReservoirBackend):
         self._closed = False
         self._buf = np.zeros(self.n_nodes * self.awg_spn, dtype=np.float32)
         self._batch_buf: np.ndarray | None = None  # encode_batch's (segments, stride) samples
+        self._grid: NodeGrid | None = None  # node_grid(), for the scaling of _grid_key
+        self._grid_key: tuple | None = None
         self._template = np.zeros(0)
         #: Input segments the waveform holds (B of the last layout).
         self.capacity = 1
@@ -869,8 +875,32 @@ class AwgOscBackend(ReservoirBackend):
             self.scope_spn,
             self.guard,
         )
-        out = (out - self.dark_volts) * (1.0 / self.peak_volts)
+        grid = self.node_grid()
+        if grid is not None:
+            out = grid.values(out)
+        else:
+            out = (out - self.dark_volts) * (1.0 / self.peak_volts)
         return out[0] if segments == 1 else out
+
+    def node_grid(self) -> NodeGrid | None:
+        """The exact float32 grid node states lie on (:mod:`drivers.node_grid`) for the
+        scope's present ``WFMOutpre`` scaling and the calibration, None if there is none
+        (2-byte codes) or the scope is not connected."""
+        if self.scope is None or not self.scope.is_open:
+            return None
+        pre = self.scope.preamble
+        key = (self.scope_spn - 2 * self.guard, pre.byte_width, pre.signed, pre.ymult,
+               pre.yoff, pre.yzero, self.dark_volts, self.peak_volts)  # fmt: skip
+        if key != self._grid_key:
+            self._grid, self._grid_key = node_grid(*key), key
+        return self._grid
+
+    @property
+    def node_levels(self) -> np.ndarray | None:  # type: ignore[override]
+        """Every value a node state can take (the grid's levels), so the replay memory
+        stores uint16 codes; None without a grid (float32)."""
+        grid = self.node_grid() if self._opened else None
+        return None if grid is None else grid.node_levels()
 
     def respond(self, u: np.ndarray) -> np.ndarray:
         """Node states for one input (retrying a step after a timeout or lost connection)."""
@@ -972,6 +1002,7 @@ class AwgOscBackend(ReservoirBackend):
                 "u": np.asarray(u, dtype=np.float64),
                 "dark_volts": self.dark_volts,
                 "peak_volts": self.peak_volts,
+                "node_step": 0.0 if (grid := self.node_grid()) is None else grid.step,
                 "clipped_samples": clipped,
             },
         )

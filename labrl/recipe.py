@@ -204,7 +204,7 @@ class AgentSection(Section):
         description="node states in the replay memory: codes (the backend's ADC codes where "
         "exact: sim's uint8, 4x less memory and state, identical results), float32, or auto: "
         "codes where the compiled update decodes them with one multiply-add (sim's ADC "
-        "grid), else float32 (docs/benchmarks.md)",
+        "grid, awg-osc's uint16 code sums), else float32 (docs/benchmarks.md)",
     )
 
     @property

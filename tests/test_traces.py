@@ -69,7 +69,11 @@ def test_trace_every_keeps_every_nth_step_with_its_windows(emu, tmp_path: Path):
         # The windows are the samples the node states were averaged from.
         volts = np.array([rec[a:b].mean() for a, b in win])
         nodes = (volts - float(t["dark_volts"])) / float(t["peak_volts"])
-        np.testing.assert_allclose(nodes, t["nodes"], atol=1e-5)
+        # on the node grid: within half its step and 2^-9 (drivers.node_grid), and the
+        # float32 record's rounding
+        step = float(t["node_step"])
+        assert 0 < step < 1e-3
+        np.testing.assert_allclose(nodes, t["nodes"], atol=step / 2 + 1e-5, rtol=2.0**-9)
         # The preamble window holds the Barker-13 chips: +1 and -1 chips at two levels.
         p0, p1 = (int(x) for x in t["preamble"])
         chips = rec[p0:p1].reshape(13, -1)[:, 4:-4].mean(axis=1)
