@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.awg_osc import AwgOscSettings
+from drivers.awg_osc_settings import AwgOscSettings
 from drivers.calibrate import fit_transfer
 from drivers.calibration import Calibration, bias_drift_rad
 from drivers.waveform import (

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from drivers.awg70002a import AWG70002A, AwgChannel
-from drivers.awg_osc import AwgOscBackend, AwgOscSettings
+from drivers.awg_osc import AwgOscBackend
+from drivers.awg_osc_settings import AwgOscSettings
 from labrl.errors import RecipeError, SafetyError
 from labrl.instrument_limits import AWG_LIMITS, AWG_MODEL
 from labrl.recipe import validate_recipe
