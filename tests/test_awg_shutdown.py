@@ -218,7 +218,15 @@ def test_ctrl_c_while_an_awg_reply_is_pending_leaves_the_output_off(emu, tmp_pat
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
     log = emu.awg.command_log[n:]
     first_off = log.index("OUTPut1:STATe OFF")
-    assert first_off <= 1 and "*IDN?" not in log, log  # at most the step's message in flight
+    # before the output goes off, only what the client had sent when the signal came:
+    # the AWG logs a message once it has read it, so the step's data write may still be
+    # on its way when the test reads the log, then its error query, waiting for the
+    # slow reply; no message of another step, no reconnect
+    in_flight = log[:first_off]
+    assert len(in_flight) <= 2 and "*IDN?" not in log, log
+    if len(in_flight) == 2:
+        assert in_flight[0].startswith("WLISt:WAVeform:DATA"), log
+        assert in_flight[1] == "SYSTem:ERRor:NEXT?", log
     assert log[-5:] == SHUTDOWN
 
 
