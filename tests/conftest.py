@@ -102,3 +102,16 @@ def emulator_addresses(emu) -> list[str]:
         "--set",
         f"backend.awg_osc.scope.resource={emu.scope_resource}",
     ]
+
+
+def shutdown_messages(server) -> list[str]:
+    """The messages of the session that sent the last ``OUTPut1:STATe OFF``, from it on.
+
+    The emulator serves each session on its own thread, so on a loaded machine a
+    closed session's last buffered message (say a reconnect's ``*CLS``) may run
+    in between; what one session sent is its own order.
+    """
+    log = list(server.session_log)
+    last = max(k for k, (_, m) in enumerate(log) if m == "OUTPut1:STATe OFF")
+    session = log[last][0]
+    return [m for s, m in log[last:] if s == session]

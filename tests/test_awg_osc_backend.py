@@ -22,6 +22,7 @@ from labrl.errors import InstrumentError, RecipeError, SafetyError
 from labrl.recipe import validate_recipe
 from sim_backend.emulator import EmulatorConfig, FaultConfig, running_emulator
 from sim_backend.optics import OpticalChain
+from tests.conftest import shutdown_messages
 
 RECIPE = Path(__file__).resolve().parents[1] / "lab_configs" / "cartpole_awg_osc.yaml"
 
@@ -263,7 +264,7 @@ def test_dead_scope_stops_with_instrument_error_and_output_off(emu):
     assert time.monotonic() - t0 < 5
     backend.close()  # what the loop's finally does
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
-    assert emu.awg.command_log[-5:] == SHUTDOWN
+    assert shutdown_messages(emu.awg) == SHUTDOWN
 
 
 def test_dead_awg_stops_with_instrument_error_close_still_safe(emu):

@@ -30,6 +30,7 @@ from tests.conftest import (
     only_run_dir,
     read_summary,
     run_labrl,
+    shutdown_messages,
 )
 
 RECIPE = LAB_CONFIGS / "cartpole_awg_osc.yaml"
@@ -105,7 +106,7 @@ def test_dropped_connection_off_is_the_first_message_of_the_fresh_session(emu):
     awg.safe_shutdown(verify_timeout_s=3.0)
     log = emu.awg.command_log[n:]
     assert log[0] == "OUTPut1:STATe OFF" and "*IDN?" not in log
-    assert log[-5:] == SHUTDOWN
+    assert shutdown_messages(emu.awg) == SHUTDOWN
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
     awg.close()
 
@@ -237,5 +238,5 @@ def test_resource_manager_closed_underneath_a_fresh_session_still_switches_off(e
     pyvisa.ResourceManager("@py").close()  # PyVISA's one manager per library: the driver's too
     awg.safe_shutdown(verify_timeout_s=3.0)
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
-    assert emu.awg.command_log[-5:] == SHUTDOWN
+    assert shutdown_messages(emu.awg) == SHUTDOWN
     awg.close()

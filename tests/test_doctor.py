@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from labrl.cli import app
 from sim_backend.emulator import BenchFaults, EmulatorConfig, running_emulator
-from tests.conftest import LAB_CONFIGS, emulator_addresses, run_labrl
+from tests.conftest import LAB_CONFIGS, emulator_addresses, run_labrl, shutdown_messages
 from tests.test_awg_osc_backend import SHUTDOWN
 from tests.test_emulator_fault_cli import emulate
 
@@ -35,7 +35,7 @@ def status(output: str) -> dict[str, str]:
 
 def assert_output_off(emu) -> None:
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
-    assert emu.awg.command_log[-5:] == SHUTDOWN
+    assert shutdown_messages(emu.awg) == SHUTDOWN
 
 
 def test_a_healthy_bench_passes_every_check(emu):

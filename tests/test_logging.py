@@ -124,4 +124,7 @@ def test_retries_and_reconnects_are_warnings(tmp_path: Path):
     text = log_file.read_text()
     assert re.search(r"WARNING drivers\.awg_osc: awg-osc: .*reconnecting \(retry 1\)", text)
     assert "reconnecting (retry 1)" in r.stderr
-    assert " DEBUG " not in text and "CURVe?" not in text
+    # no message traffic (DEBUG): the retry's warning may name the query it timed out on
+    # (on a loaded machine the drop shows as a timeout), but no step's commands appear
+    assert " DEBUG " not in text and " INFO " not in text
+    assert "ACQuire:STATE" not in text and "WLISt:WAVeform:DATA" not in text

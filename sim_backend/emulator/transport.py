@@ -18,6 +18,7 @@ client connects while no other client is connected.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import select
 import socket
 import threading
@@ -34,9 +35,11 @@ MAX_INPUT_BYTES = 512 * 1024 * 1024
 class Connection:
     """One client connection; ``gone()`` lets a blocking ``*OPC?`` notice a hang-up."""
 
-    def __init__(self, sock: socket.socket, server: InstrumentServer):
+    def __init__(self, sock: socket.socket, server: InstrumentServer, number: int = 0):
         self.sock = sock
         self.server = server
+        #: Sessions are numbered from 1 in the order they connect.
+        self.number = number
 
     def gone(self) -> bool:
         """True if the client closed the connection or the server is stopping."""
@@ -58,7 +61,10 @@ class InstrumentServer:
         instrument: the instrument model; its attributes are also reachable on
             the server (``server.run_state`` is ``server.instrument.run_state``).
         command_log: received program messages, blocks abbreviated
-            (``'#<6000 float32>'``), in arrival order.
+            (``'#<6000 float32>'``), in the order they were executed.
+        session_log: the same as (session number, message): one thread serves each
+            session, so a closed session's last messages may execute after a newer
+            session's first ones.
         faults: the :class:`FaultConfig` in force; assigning re-arms one-shots.
     """
 
@@ -76,6 +82,8 @@ class InstrumentServer:
         self.name = name
         self.block_timeout_s = block_timeout_s
         self.command_log: list[str] = []
+        self.session_log: list[tuple[int, str]] = []
+        self._session_numbers = itertools.count(1)
         #: Called (no arguments) when a client connects while no other is connected.
         self.on_session: Any = None
         self._faults = FaultState(faults or FaultConfig())
@@ -84,6 +92,7 @@ class InstrumentServer:
         self._threads: list[threading.Thread] = []
         self._conns: set[socket.socket] = set()
         self._conns_lock = threading.Lock()
+        self._log_lock = threading.Lock()
         self.port = port
         self._listen()
 
@@ -182,7 +191,7 @@ class InstrumentServer:
             t.start()
 
     def _serve(self, sock: socket.socket) -> None:
-        conn = Connection(sock, self)
+        conn = Connection(sock, self, next(self._session_numbers))
         buf = bytearray()
         need = 0  # bytes the buffer must hold before framing is worth retrying
         in_block = False
@@ -210,7 +219,10 @@ class InstrumentServer:
                             f"Invalid block data; block shorter than its header, "
                             f"{len(buf)} bytes discarded",
                         )
-                        self.command_log.append(f"<truncated message: {len(buf)} bytes discarded>")
+                        note = f"<truncated message: {len(buf)} bytes discarded>"
+                        with self._log_lock:
+                            self.command_log.append(note)
+                            self.session_log.append((conn.number, note))
                         buf.clear()
                         need, in_block = 0, False
                     continue
@@ -236,7 +248,9 @@ class InstrumentServer:
         state.receive()
         t_arrived = time.monotonic()
         parts, log = self.instrument.execute(msg, conn)
-        self.command_log.append(log)
+        with self._log_lock:  # both logs in one order
+            self.command_log.append(log)
+            self.session_log.append((conn.number, log))
         injected = state.take_error()
         if injected is not None:
             self.instrument.push_error(*injected)
