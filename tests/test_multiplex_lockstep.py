@@ -33,9 +33,11 @@ def sweep_args(emu, out: Path, trials: int, episodes: int) -> list[str]:
         "--workers", "1", "--episodes", str(episodes), "--out", str(out), "--quiet",
         *emulator_addresses(emu),
         "--set", "run.state_interval_s=0",
+        # no retries: a fault ends the run at once; a killed instrument is a connection
+        # error, not a timeout, so the timeouts can leave a loaded machine its stalls
         "--set", "backend.awg_osc.retries=0",
-        "--set", "backend.awg_osc.scope.timeout_s=0.5",
-        "--set", "backend.awg_osc.awg.timeout_s=0.5",
+        "--set", "backend.awg_osc.scope.timeout_s=5",
+        "--set", "backend.awg_osc.awg.timeout_s=5",
     ]  # fmt: skip
 
 
@@ -175,12 +177,14 @@ def test_without_noise_the_group_gives_each_trial_its_episodes_alone(tmp_path):
     with running_emulator(quiet()) as emu:
         group = sweep_args(emu, tmp_path / "group", trials=3, episodes=episodes)
         group += learning
-        assert CliRunner().invoke(app, group).exit_code == 0
+        result = CliRunner().invoke(app, group)
+        assert result.exit_code == 0, result.output
     with running_emulator(quiet()) as emu:
         alone = sweep_args(emu, tmp_path / "alone", trials=3, episodes=episodes)
         alone[alone.index("--lockstep") + 1] = "1"
         alone += learning
-        assert CliRunner().invoke(app, alone).exit_code == 0
+        result = CliRunner().invoke(app, alone)
+        assert result.exit_code == 0, result.output
     for seed in range(3):  # segments 1 and 2 too: the guard leaves nothing of the others
         group_steps = steps(tmp_path / "group", seed)
         assert group_steps == steps(tmp_path / "alone", seed)
