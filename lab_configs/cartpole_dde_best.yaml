@@ -1,8 +1,14 @@
 # CartPole-v0 on the paper's numerical model (Fig. 3a's reservoir,
 # lab_configs/cartpole_dde.yaml: Table 2, kappa 0.9, mu 0.6, b 0.8) with the best
-# readout settings measured in REPRODUCTION.md, "Beyond the paper" (chosen on seeds
-# 0-9): a replay memory of 60,000 transitions (every step of a 300-episode run)
-# instead of 4,000. Reward and Eq. (4) are the paper's.
+# readout settings measured in REPRODUCTION.md, "Beyond the paper" (all chosen on
+# seeds 0-9; seeds 100-109 and 200-209 were run afterwards): a replay memory of
+# 60,000 transitions (every step of a 300-episode run) instead of 4,000; alpha
+# 1.4e-3, 3.5x the paper's, because the dde node states are smaller than the
+# ELM's (||v||^2 about 65 against 220 on sim), so a step of Eq. (4) moves Q by
+# about alpha ||v||^2 = 0.09, as the paper's alpha does on sim; and Eq. (4) from
+# the 32nd stored transition on (episode 2) instead of the 256th (a minibatch's
+# worth, episode ~12; minibatches are drawn with replacement). Reward and the
+# form of Eq. (4) are the paper's.
 name: cartpole-dde-best
 env:
   kwargs: {sutton_barto_reward: true}
@@ -14,8 +20,9 @@ backend:
 agent:
   readout: paper
   update: sequential
-  alpha: 4.0e-4
+  alpha: 1.4e-3
   gamma: 0.995
   memory: 60000
+  learn_start: 32
 run:
   episodes: 300
