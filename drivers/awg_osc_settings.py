@@ -29,14 +29,20 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class AwgSettings(_Section):
+class _Session(_Section):
+    """The VISA session to one instrument."""
+
+    resource: str = Field(description="VISA resource (VXI-11, HiSLIP or SOCKET)")
+    visa_library: str = Field("@py", description='PyVISA library: "@py" (pyvisa-py) or "@ivi"')
+    timeout_s: float = Field(2.0, gt=0, le=600, description="VISA I/O timeout, s")
+
+
+class AwgSettings(_Session):
     """The AWG70002A."""
 
     resource: str = Field(
         "TCPIP0::192.0.2.10::inst0::INSTR", description="VISA resource (VXI-11, HiSLIP or SOCKET)"
     )
-    visa_library: str = Field("@py", description='PyVISA library: "@py" (pyvisa-py) or "@ivi"')
-    timeout_s: float = Field(2.0, gt=0, le=600, description="VISA I/O timeout, s")
     channel: int = Field(1, ge=1, le=2, description="analog channel driving the amplifier")
     sample_rate_hz: float = Field(
         SAMPLE_RATE_HZ[1],
@@ -54,14 +60,12 @@ class AwgSettings(_Section):
     )
 
 
-class ScopeSettings(_Section):
+class ScopeSettings(_Session):
     """The DPO72304SX."""
 
     resource: str = Field(
         "TCPIP0::192.0.2.11::inst0::INSTR", description="VISA resource (VXI-11, HiSLIP or SOCKET)"
     )
-    visa_library: str = Field("@py", description='PyVISA library: "@py" (pyvisa-py) or "@ivi"')
-    timeout_s: float = Field(2.0, gt=0, le=600, description="VISA I/O timeout, s")
     sample_rate_hz: float = Field(50e9, gt=0, le=1e11, description="sample rate, Sa/s")
     signal_channel: int = Field(1, ge=1, le=4, description="channel with the photodetector")
     trigger_channel: int = Field(2, ge=1, le=4, description="channel with AWG marker 1")
