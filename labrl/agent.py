@@ -63,6 +63,9 @@ class LinearQAgent:
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
         least_squares: with update "least_squares", what :mod:`labrl.least_squares` solves.
         alpha_decay: tau > 0: the step after n minibatches is alpha / (1 + n / tau); 0: alpha.
+        alpha_zero_at: T > 0: the step falls from alpha to 0 over T minibatches and stays 0
+            (``alpha_shape`` "linear": alpha (1 - n / T); "cosine": alpha (1 + cos(pi n / T)) / 2);
+            0: no such schedule.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -81,6 +84,8 @@ class LinearQAgent:
         nlms_eps: float = 1.0,
         least_squares: LeastSquaresSettings | None = None,
         alpha_decay: int = 0,
+        alpha_zero_at: int = 0,
+        alpha_shape: str = "linear",
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -100,6 +105,9 @@ class LinearQAgent:
             raise ValueError("update 'least_squares' and its settings go together")
         self.solver = None if least_squares is None else LeastSquaresLearner(least_squares)
         self.alpha, self.gamma, self.alpha_decay = alpha, gamma, alpha_decay
+        if alpha_shape not in ("linear", "cosine"):
+            raise ValueError(f"alpha_shape must be 'linear' or 'cosine', got {alpha_shape!r}")
+        self.alpha_zero_at, self.alpha_shape = alpha_zero_at, alpha_shape
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -131,12 +139,23 @@ class LinearQAgent:
         """Minibatches of Eq. (4) applied so far."""
         return int(self._opts[2][self._row])
 
+    @property
+    def varying_step(self) -> bool:
+        """Whether the step depends on the minibatch count (a decay or a schedule to 0)."""
+        return bool(self.alpha_decay or self.alpha_zero_at)
+
     def step_size(self) -> float:
-        """alpha / (1 + n / tau) after n = :attr:`updates` minibatches (``alpha_decay`` tau),
-        else alpha."""
-        return (
-            self.alpha / (1.0 + self.updates / self.alpha_decay) if self.alpha_decay else self.alpha
-        )
+        """The step after n = :attr:`updates` minibatches: with ``alpha_zero_at`` T,
+        alpha (1 - f) (linear) or alpha (1 + cos(pi f)) / 2 (cosine), f = min(n / T, 1);
+        with ``alpha_decay`` tau, alpha / (1 + n / tau); else alpha."""
+        if self.alpha_zero_at:
+            f = min(self.updates / self.alpha_zero_at, 1.0)
+            if self.alpha_shape == "linear":
+                return self.alpha * (1.0 - f)
+            return self.alpha * 0.5 * (1.0 + math.cos(math.pi * f))
+        if self.alpha_decay:
+            return self.alpha / (1.0 + self.updates / self.alpha_decay)
+        return self.alpha
 
     def _features_of(self, v: np.ndarray) -> np.ndarray:
         """x(v) with the kernel's own centre and scale rows (no allocation per step)."""
@@ -266,8 +285,8 @@ class Readouts:
         capacity: replay memory per trial, transitions.
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
-        target, target_every, nlms, nlms_eps, least_squares, alpha_decay: as
-            :class:`LinearQAgent`, for every trial.
+        target, target_every, nlms, nlms_eps, least_squares, alpha_decay, alpha_zero_at,
+            alpha_shape: as :class:`LinearQAgent`, for every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -289,6 +308,8 @@ class Readouts:
         node_levels: np.ndarray | None = None,
         least_squares: LeastSquaresSettings | None = None,
         alpha_decay: int = 0,
+        alpha_zero_at: int = 0,
+        alpha_shape: str = "linear",
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -321,6 +342,8 @@ class Readouts:
                 nlms_eps,
                 least_squares,
                 alpha_decay,
+                alpha_zero_at,
+                alpha_shape,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip
@@ -352,7 +375,7 @@ class Readouts:
                     self._faster = (FasterUpdate(update, sequential_update_many_parallel)
                                     if threads else update)  # fmt: skip
                 update = self._faster
-            if self.agents[0].alpha_decay:  # each trial's step from its own minibatch count
+            if self.agents[0].varying_step:  # each trial's step from its own minibatch count
                 for i in learners:  # one trial per call: no threads to choose between
                     sequential_update_many(w, bank.arrays(), index, self._all[i : i + 1],
                                            self.agents[i].step_size(), self.gamma,

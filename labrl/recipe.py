@@ -149,6 +149,12 @@ class AgentSection(Section):
     gamma: float = Field(0.995, ge=0, le=1, description="discount rate of Eq. (4)")
     alpha_decay: int = Field(0, ge=0, description="tau: step alpha / (1 + n / tau) after n "
                              "minibatches (0: a constant alpha, the paper's)")  # fmt: skip
+    alpha_zero_at: int = Field(0, ge=0, description="T: the step falls from alpha to 0 over T "
+                               "minibatches, then stays 0 (a learner that stops; 0: no such "
+                               "schedule)")  # fmt: skip
+    alpha_shape: Literal["linear", "cosine"] = Field(
+        "linear", description="with alpha_zero_at T: alpha (1 - n/T) or alpha (1 + cos(pi n/T))/2"
+    )
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
     learn_start: int | None = Field(
@@ -218,6 +224,8 @@ class AgentSection(Section):
             raise ValueError(f"batch ({self.batch}) must not exceed memory ({self.memory})")
         if self.update == "mean" and (self.readout != "paper" or self.nlms):
             raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
+        if self.alpha_decay and self.alpha_zero_at:
+            raise ValueError("alpha_decay and alpha_zero_at are two step schedules: choose one")
         return self
 
 

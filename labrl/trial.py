@@ -144,6 +144,8 @@ def learner_options(recipe: Recipe) -> dict[str, Any]:
         "nlms_eps": ag.nlms_eps,
         "least_squares": least_squares,
         "alpha_decay": ag.alpha_decay,
+        "alpha_zero_at": ag.alpha_zero_at,
+        "alpha_shape": ag.alpha_shape,
     }
 
 
