@@ -1,0 +1,102 @@
+"""A step that falls to 0 (``agent.alpha_zero_at`` T, ``agent.alpha_shape``): a learner that
+stops after T minibatches."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from labrl.agent import LinearQAgent, Readouts
+from labrl.errors import RecipeError
+from labrl.features import NodeFeatures
+from labrl.recipe import load_recipe
+from labrl.trial import Seeds, make_learner
+from labrl.update_reference import reference_update
+from tests.test_agent import memory_with
+
+N = 20
+
+
+def _agent(w0: np.ndarray, **kw) -> LinearQAgent:
+    f = NodeFeatures(center=np.full(N, 0.5, np.float32), bias=True)
+    return LinearQAgent(w0.copy(), 0.4, 0.95, np.random.default_rng(1), features=f, nlms=True,
+                        **kw)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("shape", "step"),
+    [
+        ("linear", lambda n: 0.4 * (1 - min(n / 4, 1))),
+        ("cosine", lambda n: 0.4 * 0.5 * (1 + math.cos(math.pi * min(n / 4, 1)))),
+    ],
+)
+def test_each_minibatch_takes_the_scheduled_step_then_none(shape, step):
+    rng = np.random.default_rng(0)
+    m = memory_with(rng, 100, N, 3)
+    w0 = rng.uniform(-0.1, 0.1, (3, N + 1)).astype(np.float32)
+    agent = _agent(w0, alpha_zero_at=4, alpha_shape=shape)
+    draw = np.random.default_rng(1)  # the agent's minibatches, drawn again
+    ref = w0.astype(np.float64)
+    for n in range(4):
+        assert agent.step_size() == pytest.approx(step(n), abs=1e-15)
+        idx = m.sample_indices(draw, 16)
+        agent.learn(m, 16)
+        ref = reference_update(ref, m.v, m.action, m.reward, m.v_next, m.terminated, idx,
+                               step(n), 0.95, center=np.full(N, 0.5, np.float32), bias=True,
+                               nlms=True)  # fmt: skip
+    np.testing.assert_allclose(agent.weights, ref, rtol=1e-4, atol=2e-6)
+    assert np.abs(agent.weights - w0).max() > 1e-3  # it did learn before T
+    stopped = agent.weights.copy()
+    for _ in range(5):  # after T minibatches: step 0, the readout no longer moves
+        assert agent.step_size() == 0.0
+        agent.learn(m, 16)
+    assert np.array_equal(agent.weights, stopped)
+
+
+def test_readouts_schedule_each_trial_by_its_own_count():
+    rng = np.random.default_rng(3)
+    f = NodeFeatures(center=np.full(N, 0.5, np.float32), bias=True)
+    w0 = rng.uniform(-0.1, 0.1, (2, 3, N + 1)).astype(np.float32)
+    group = Readouts(w0.copy(), [np.random.default_rng(i) for i in range(2)], 0.3, 0.95,
+                     "sequential", 100, 8, f, nlms=True, alpha_zero_at=5,
+                     alpha_shape="cosine")  # fmt: skip
+    alone = [LinearQAgent(w0[i].copy(), 0.3, 0.95, np.random.default_rng(i), features=f,
+                          nlms=True, alpha_zero_at=5, alpha_shape="cosine")
+             for i in range(2)]  # fmt: skip
+    memories = [memory_with(np.random.default_rng(10 + i), 100, N, 3) for i in range(2)]
+    for i in range(2):
+        group.memories[i].load_state(memories[i].state())
+    for step in range(7):  # trial 1 skips some minibatches: the two counts differ
+        trials = [0, 1] if step % 3 else [0]
+        assert group.learn(trials) == []
+        for i in trials:
+            alone[i].learn(memories[i], 8)
+    assert group.agents[0].step_size() == 0.0 and group.agents[1].step_size() > 0.0
+    for i in range(2):
+        assert np.array_equal(group.weights[i], alone[i].weights)
+
+
+def test_a_resumed_agent_takes_the_step_where_it_left_off():
+    rng = np.random.default_rng(0)
+    m = memory_with(rng, 100, N, 3)
+    w0 = rng.uniform(-0.1, 0.1, (3, N + 1)).astype(np.float32)
+    agent = _agent(w0, alpha_zero_at=10)
+    for _ in range(3):
+        agent.learn(m, 16)
+    resumed = _agent(agent.weights, alpha_zero_at=10)
+    assert resumed.step_size() == 0.4
+    resumed.load_learner_state(agent.learner_state())
+    assert resumed.step_size() == agent.step_size() == pytest.approx(0.4 * 0.7)
+
+
+def test_the_recipe_keys_reach_the_agent_and_one_schedule_at_a_time():
+    recipe = load_recipe(None, ["agent.alpha_zero_at=5000", "agent.alpha_shape=cosine"])
+    agent, _ = make_learner(recipe, Seeds(0), 2, 10)
+    assert (agent.alpha_zero_at, agent.alpha_shape) == (5000, "cosine")
+    assert agent.step_size() == agent.alpha
+    with pytest.raises(RecipeError, match="alpha_zero_at"):
+        load_recipe(None, ["agent.alpha_zero_at=5000", "agent.alpha_decay=100"])
+    with pytest.raises(RecipeError, match="alpha_shape"):
+        load_recipe(None, ["agent.alpha_shape=step"])
