@@ -63,8 +63,9 @@ class LinearQAgent:
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
         least_squares: with update "least_squares", what :mod:`labrl.least_squares` solves.
         alpha_decay: tau > 0: the step after n minibatches is alpha / (1 + n / tau); 0: alpha.
-        alpha_zero_at: T > 0: the step falls from alpha to 0 over T minibatches and stays 0
-            (``alpha_shape`` "linear": alpha (1 - n / T); "cosine": alpha (1 + cos(pi n / T)) / 2);
+        alpha_zero_at: T > 0: the step is alpha for the first ``alpha_hold`` H minibatches,
+            falls to 0 at T and stays 0: with f = min(max(n - H, 0) / (T - H), 1),
+            ``alpha_shape`` "linear": alpha (1 - f); "cosine": alpha (1 + cos(pi f)) / 2;
             0: no such schedule.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
@@ -86,6 +87,7 @@ class LinearQAgent:
         alpha_decay: int = 0,
         alpha_zero_at: int = 0,
         alpha_shape: str = "linear",
+        alpha_hold: int = 0,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -107,7 +109,10 @@ class LinearQAgent:
         self.alpha, self.gamma, self.alpha_decay = alpha, gamma, alpha_decay
         if alpha_shape not in ("linear", "cosine"):
             raise ValueError(f"alpha_shape must be 'linear' or 'cosine', got {alpha_shape!r}")
-        self.alpha_zero_at, self.alpha_shape = alpha_zero_at, alpha_shape
+        if alpha_zero_at and not 0 <= alpha_hold < alpha_zero_at:
+            raise ValueError(f"alpha_hold ({alpha_hold}) must be below alpha_zero_at")
+        self.alpha_zero_at, self.alpha_hold = alpha_zero_at, alpha_hold
+        self.alpha_shape = alpha_shape
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -145,11 +150,13 @@ class LinearQAgent:
         return bool(self.alpha_decay or self.alpha_zero_at)
 
     def step_size(self) -> float:
-        """The step after n = :attr:`updates` minibatches: with ``alpha_zero_at`` T,
-        alpha (1 - f) (linear) or alpha (1 + cos(pi f)) / 2 (cosine), f = min(n / T, 1);
-        with ``alpha_decay`` tau, alpha / (1 + n / tau); else alpha."""
+        """The step after n = :attr:`updates` minibatches: with ``alpha_zero_at`` T and
+        ``alpha_hold`` H, alpha (1 - f) (linear) or alpha (1 + cos(pi f)) / 2 (cosine),
+        f = min(max(n - H, 0) / (T - H), 1); with ``alpha_decay`` tau, alpha / (1 + n / tau);
+        else alpha."""
         if self.alpha_zero_at:
-            f = min(self.updates / self.alpha_zero_at, 1.0)
+            hold = self.alpha_hold
+            f = min(max(self.updates - hold, 0) / (self.alpha_zero_at - hold), 1.0)
             if self.alpha_shape == "linear":
                 return self.alpha * (1.0 - f)
             return self.alpha * 0.5 * (1.0 + math.cos(math.pi * f))
@@ -286,7 +293,7 @@ class Readouts:
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
         target, target_every, nlms, nlms_eps, least_squares, alpha_decay, alpha_zero_at,
-            alpha_shape: as :class:`LinearQAgent`, for every trial.
+            alpha_shape, alpha_hold: as :class:`LinearQAgent`, for every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -310,6 +317,7 @@ class Readouts:
         alpha_decay: int = 0,
         alpha_zero_at: int = 0,
         alpha_shape: str = "linear",
+        alpha_hold: int = 0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -344,6 +352,7 @@ class Readouts:
                 alpha_decay,
                 alpha_zero_at,
                 alpha_shape,
+                alpha_hold,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip

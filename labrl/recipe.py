@@ -152,8 +152,12 @@ class AgentSection(Section):
     alpha_zero_at: int = Field(0, ge=0, description="T: the step falls from alpha to 0 over T "
                                "minibatches, then stays 0 (a learner that stops; 0: no such "
                                "schedule)")  # fmt: skip
+    alpha_hold: int = Field(0, ge=0, description="H: with alpha_zero_at T, minibatches at alpha "
+                            "before the step starts to fall")  # fmt: skip
     alpha_shape: Literal["linear", "cosine"] = Field(
-        "linear", description="with alpha_zero_at T: alpha (1 - n/T) or alpha (1 + cos(pi n/T))/2"
+        "linear",
+        description="with alpha_zero_at T: alpha (1 - f) or alpha (1 + cos(pi f)) / 2, "
+        "f = min(max(n - H, 0) / (T - H), 1) after n minibatches",
     )
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
@@ -226,6 +230,10 @@ class AgentSection(Section):
             raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
         if self.alpha_decay and self.alpha_zero_at:
             raise ValueError("alpha_decay and alpha_zero_at are two step schedules: choose one")
+        if self.alpha_zero_at and self.alpha_hold >= self.alpha_zero_at:
+            raise ValueError(
+                f"alpha_hold ({self.alpha_hold}) must be below alpha_zero_at ({self.alpha_zero_at})"
+            )
         return self
 
 

@@ -146,6 +146,7 @@ def learner_options(recipe: Recipe) -> dict[str, Any]:
         "alpha_decay": ag.alpha_decay,
         "alpha_zero_at": ag.alpha_zero_at,
         "alpha_shape": ag.alpha_shape,
+        "alpha_hold": ag.alpha_hold,
     }
 
 
