@@ -26,17 +26,18 @@ def _agent(w0: np.ndarray, **kw) -> LinearQAgent:
 
 
 @pytest.mark.parametrize(
-    ("shape", "step"),
+    ("shape", "hold", "step"),
     [
-        ("linear", lambda n: 0.4 * (1 - min(n / 4, 1))),
-        ("cosine", lambda n: 0.4 * 0.5 * (1 + math.cos(math.pi * min(n / 4, 1)))),
+        ("linear", 0, lambda n: 0.4 * (1 - min(n / 4, 1))),
+        ("cosine", 0, lambda n: 0.4 * 0.5 * (1 + math.cos(math.pi * min(n / 4, 1)))),
+        ("linear", 2, lambda n: 0.4 * (1 - min(max(n - 2, 0) / 2, 1))),
     ],
 )
-def test_each_minibatch_takes_the_scheduled_step_then_none(shape, step):
+def test_each_minibatch_takes_the_scheduled_step_then_none(shape, hold, step):
     rng = np.random.default_rng(0)
     m = memory_with(rng, 100, N, 3)
     w0 = rng.uniform(-0.1, 0.1, (3, N + 1)).astype(np.float32)
-    agent = _agent(w0, alpha_zero_at=4, alpha_shape=shape)
+    agent = _agent(w0, alpha_zero_at=4, alpha_shape=shape, alpha_hold=hold)
     draw = np.random.default_rng(1)  # the agent's minibatches, drawn again
     ref = w0.astype(np.float64)
     for n in range(4):
@@ -98,5 +99,7 @@ def test_the_recipe_keys_reach_the_agent_and_one_schedule_at_a_time():
     assert agent.step_size() == agent.alpha
     with pytest.raises(RecipeError, match="alpha_zero_at"):
         load_recipe(None, ["agent.alpha_zero_at=5000", "agent.alpha_decay=100"])
+    with pytest.raises(RecipeError, match="alpha_hold"):
+        load_recipe(None, ["agent.alpha_zero_at=5000", "agent.alpha_hold=5000"])
     with pytest.raises(RecipeError, match="alpha_shape"):
         load_recipe(None, ["agent.alpha_shape=step"])
