@@ -154,6 +154,13 @@ class AgentSection(Section):
                                "schedule)")  # fmt: skip
     alpha_hold: int = Field(0, ge=0, description="H: with alpha_zero_at T, minibatches at alpha "
                             "before the step starts to fall")  # fmt: skip
+    average_tau: int = Field(
+        0,
+        ge=0,
+        description="tau_w: act with an exponential average of the weights, w_bar += "
+        "(s_n / alpha) (w - w_bar) / tau_w per minibatch of step s_n; Eq. (4) learns on w "
+        "(0: act with w)",
+    )
     alpha_shape: Literal["linear", "cosine"] = Field(
         "linear",
         description="with alpha_zero_at T: alpha (1 - f) or alpha (1 + cos(pi f)) / 2, "
@@ -230,6 +237,8 @@ class AgentSection(Section):
             raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
         if self.alpha_decay and self.alpha_zero_at:
             raise ValueError("alpha_decay and alpha_zero_at are two step schedules: choose one")
+        if self.average_tau and self.update in ("lstdq", "fqi"):
+            raise ValueError(f"average_tau averages Eq. (4)'s steps, not update {self.update!r}")
         if self.alpha_zero_at and self.alpha_hold >= self.alpha_zero_at:
             raise ValueError(
                 f"alpha_hold ({self.alpha_hold}) must be below alpha_zero_at ({self.alpha_zero_at})"
