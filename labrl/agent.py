@@ -158,6 +158,11 @@ class LinearQAgent:
         """Whether the step depends on the minibatch count (a decay or a schedule to 0)."""
         return bool(self.alpha_decay or self.alpha_zero_at)
 
+    @property
+    def stopped(self) -> bool:
+        """Whether a step that falls to 0 (``alpha_zero_at``) has reached it."""
+        return bool(self.alpha_zero_at) and self.updates >= self.alpha_zero_at
+
     def step_size(self) -> float:
         """The step after n = :attr:`updates` minibatches: with ``alpha_zero_at`` T and
         ``alpha_hold`` H, alpha (1 - f) (linear) or alpha (1 + cos(pi f)) / 2 (cosine),

@@ -154,6 +154,11 @@ class AgentSection(Section):
                                "schedule)")  # fmt: skip
     alpha_hold: int = Field(0, ge=0, description="H: with alpha_zero_at T, minibatches at alpha "
                             "before the step starts to fall")  # fmt: skip
+    greedy_when_stopped: bool = Field(
+        False,
+        description="with alpha_zero_at: epsilon 0 in the episodes that start after the step "
+        "has reached 0 (the readout no longer learns, so nothing is explored for)",
+    )
     average_tau: int = Field(
         0,
         ge=0,
@@ -237,6 +242,8 @@ class AgentSection(Section):
             raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
         if self.alpha_decay and self.alpha_zero_at:
             raise ValueError("alpha_decay and alpha_zero_at are two step schedules: choose one")
+        if self.greedy_when_stopped and not self.alpha_zero_at:
+            raise ValueError("greedy_when_stopped needs a step that stops (alpha_zero_at)")
         if self.average_tau and self.update in ("lstdq", "fqi"):
             raise ValueError(f"average_tau averages Eq. (4)'s steps, not update {self.update!r}")
         if self.alpha_zero_at and self.alpha_hold >= self.alpha_zero_at:
