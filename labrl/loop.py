@@ -93,6 +93,8 @@ def _play(
                     if epsilon is None
                     else epsilon
                 )
+                if epsilon is None and ag.greedy_when_stopped and t.agent.stopped:
+                    t.epsilon = 0.0  # a readout that no longer learns has nothing to explore for
                 t.steps, t.reward_sum, t.started_s = 0, 0.0, time.perf_counter()
             else:
                 action = t.agent.act(V[i], t.epsilon)
