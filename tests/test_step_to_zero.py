@@ -15,6 +15,7 @@ from labrl.recipe import load_recipe
 from labrl.trial import Seeds, make_learner
 from labrl.update_reference import reference_update
 from tests.test_agent import memory_with
+from tests.test_loop import train_run
 
 N = 20
 
@@ -103,3 +104,20 @@ def test_the_recipe_keys_reach_the_agent_and_one_schedule_at_a_time():
         load_recipe(None, ["agent.alpha_zero_at=5000", "agent.alpha_hold=5000"])
     with pytest.raises(RecipeError, match="alpha_shape"):
         load_recipe(None, ["agent.alpha_shape=step"])
+
+
+@pytest.mark.parametrize("greedy", [True, False])
+def test_a_stopped_readout_acts_greedily_when_the_recipe_says_so(tmp_path, greedy):
+    overrides = ["run.episodes=8", "agent.batch=16", "agent.alpha_zero_at=60",
+                 f"agent.greedy_when_stopped={str(greedy).lower()}"]  # fmt: skip
+    run_dir, _ = train_run(tmp_path, overrides)
+    rows = run_dir.read_episodes()
+    learned = [int(r["total_steps"]) - 16 + 1 for r in rows]  # minibatches by each episode end
+    first = next(k for k, n in enumerate(learned) if n >= 60) + 1  # starts after the stop
+    assert 1 < first < len(rows)
+    for k, r in enumerate(rows):
+        scheduled = 0.01 + 0.99 * math.exp(-0.04 * k)
+        expected = 0.0 if greedy and k >= first else scheduled
+        assert float(r["epsilon"]) == pytest.approx(expected, abs=1e-6)
+    with pytest.raises(RecipeError, match="greedy_when_stopped"):
+        load_recipe(None, ["agent.greedy_when_stopped=true"])
