@@ -57,6 +57,7 @@ from labrl.recipe_file import (
     read_recipe_file,
     recipe_error,
 )
+from labrl.recipe_steps import StepSchedule
 
 AWG_VPP = awg_amplitude_vpp()
 
@@ -142,35 +143,12 @@ class BackendSection(BaseModel):
     kind: str = Field("sim", description="sim | dde | awg-osc | a plugin's name")
 
 
-class AgentSection(Section):
-    """Linear Q readout and Q-learning, Eq. (3)-(4) and Methods."""
+class AgentSection(Section, StepSchedule):
+    """Linear Q readout and Q-learning, Eq. (3)-(4) and Methods (its step schedule:
+    :class:`~labrl.recipe_steps.StepSchedule`)."""
 
     alpha: float = Field(4.0e-4, gt=0, le=10, description="step size of Eq. (4)")
     gamma: float = Field(0.995, ge=0, le=1, description="discount rate of Eq. (4)")
-    alpha_decay: int = Field(0, ge=0, description="tau: step alpha / (1 + n / tau) after n "
-                             "minibatches (0: a constant alpha, the paper's)")  # fmt: skip
-    alpha_zero_at: int = Field(0, ge=0, description="T: the step falls from alpha to 0 over T "
-                               "minibatches, then stays 0 (a learner that stops; 0: no such "
-                               "schedule)")  # fmt: skip
-    alpha_hold: int = Field(0, ge=0, description="H: with alpha_zero_at T, minibatches at alpha "
-                            "before the step starts to fall")  # fmt: skip
-    greedy_when_stopped: bool = Field(
-        False,
-        description="with alpha_zero_at: epsilon 0 in the episodes that start after the step "
-        "has reached 0 (the readout no longer learns, so nothing is explored for)",
-    )
-    average_tau: int = Field(
-        0,
-        ge=0,
-        description="tau_w: act with an exponential average of the weights, w_bar += "
-        "(s_n / alpha) (w - w_bar) / tau_w per minibatch of step s_n; Eq. (4) learns on w "
-        "(0: act with w)",
-    )
-    alpha_shape: Literal["linear", "cosine"] = Field(
-        "linear",
-        description="with alpha_zero_at T: alpha (1 - f) or alpha (1 + cos(pi f)) / 2, "
-        "f = min(max(n - H, 0) / (T - H), 1) after n minibatches",
-    )
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
     learn_start: int | None = Field(
@@ -240,16 +218,6 @@ class AgentSection(Section):
             raise ValueError(f"batch ({self.batch}) must not exceed memory ({self.memory})")
         if self.update == "mean" and (self.readout != "paper" or self.nlms):
             raise ValueError("update 'mean' (the averaged step) takes the paper's readout only")
-        if self.alpha_decay and self.alpha_zero_at:
-            raise ValueError("alpha_decay and alpha_zero_at are two step schedules: choose one")
-        if self.greedy_when_stopped and not self.alpha_zero_at:
-            raise ValueError("greedy_when_stopped needs a step that stops (alpha_zero_at)")
-        if self.average_tau and self.update in ("lstdq", "fqi"):
-            raise ValueError(f"average_tau averages Eq. (4)'s steps, not update {self.update!r}")
-        if self.alpha_zero_at and self.alpha_hold >= self.alpha_zero_at:
-            raise ValueError(
-                f"alpha_hold ({self.alpha_hold}) must be below alpha_zero_at ({self.alpha_zero_at})"
-            )
         return self
 
 
