@@ -63,6 +63,13 @@ class LinearQAgent:
         nlms_eps: NLMS regulariser, in the units of ||x||^2.
         least_squares: with update "least_squares", what :mod:`labrl.least_squares` solves.
         alpha_decay: tau > 0: the step after n minibatches is alpha / (1 + n / tau); 0: alpha.
+        alpha_zero_at: T > 0: the step is alpha for the first ``alpha_hold`` H minibatches,
+            falls to 0 at T and stays 0: with f = min(max(n - H, 0) / (T - H), 1),
+            ``alpha_shape`` "linear": alpha (1 - f); "cosine": alpha (1 + cos(pi f)) / 2;
+            0: no such schedule.
+        average_tau: tau_w > 0: act with an exponential average of the live weights,
+            w_bar += (s_n / alpha) (w - w_bar) / tau_w after each minibatch of step s_n (it
+            stops when the step does); Eq. (4) learns on the live w. 0: act with w.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -81,6 +88,10 @@ class LinearQAgent:
         nlms_eps: float = 1.0,
         least_squares: LeastSquaresSettings | None = None,
         alpha_decay: int = 0,
+        alpha_zero_at: int = 0,
+        alpha_shape: str = "linear",
+        alpha_hold: int = 0,
+        average_tau: int = 0,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -100,6 +111,17 @@ class LinearQAgent:
             raise ValueError("update 'least_squares' and its settings go together")
         self.solver = None if least_squares is None else LeastSquaresLearner(least_squares)
         self.alpha, self.gamma, self.alpha_decay = alpha, gamma, alpha_decay
+        if alpha_shape not in ("linear", "cosine"):
+            raise ValueError(f"alpha_shape must be 'linear' or 'cosine', got {alpha_shape!r}")
+        if alpha_zero_at and not 0 <= alpha_hold < alpha_zero_at:
+            raise ValueError(f"alpha_hold ({alpha_hold}) must be below alpha_zero_at")
+        self.alpha_zero_at, self.alpha_hold = alpha_zero_at, alpha_hold
+        self.alpha_shape = alpha_shape
+        if average_tau and least_squares is not None:
+            raise ValueError("average_tau averages Eq. (4)'s steps, not a least-squares readout")
+        self.average_tau = average_tau
+        # w_bar, the weights the agent acts with (the live ones unless averaged)
+        self.acting_weights = self.weights.copy() if average_tau else self.weights
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -131,12 +153,30 @@ class LinearQAgent:
         """Minibatches of Eq. (4) applied so far."""
         return int(self._opts[2][self._row])
 
+    @property
+    def varying_step(self) -> bool:
+        """Whether the step depends on the minibatch count (a decay or a schedule to 0)."""
+        return bool(self.alpha_decay or self.alpha_zero_at)
+
+    @property
+    def stopped(self) -> bool:
+        """Whether a step that falls to 0 (``alpha_zero_at``) has reached it."""
+        return bool(self.alpha_zero_at) and self.updates >= self.alpha_zero_at
+
     def step_size(self) -> float:
-        """alpha / (1 + n / tau) after n = :attr:`updates` minibatches (``alpha_decay`` tau),
+        """The step after n = :attr:`updates` minibatches: with ``alpha_zero_at`` T and
+        ``alpha_hold`` H, alpha (1 - f) (linear) or alpha (1 + cos(pi f)) / 2 (cosine),
+        f = min(max(n - H, 0) / (T - H), 1); with ``alpha_decay`` tau, alpha / (1 + n / tau);
         else alpha."""
-        return (
-            self.alpha / (1.0 + self.updates / self.alpha_decay) if self.alpha_decay else self.alpha
-        )
+        if self.alpha_zero_at:
+            hold = self.alpha_hold
+            f = min(max(self.updates - hold, 0) / (self.alpha_zero_at - hold), 1.0)
+            if self.alpha_shape == "linear":
+                return self.alpha * (1.0 - f)
+            return self.alpha * 0.5 * (1.0 + math.cos(math.pi * f))
+        if self.alpha_decay:
+            return self.alpha / (1.0 + self.updates / self.alpha_decay)
+        return self.alpha
 
     def _features_of(self, v: np.ndarray) -> np.ndarray:
         """x(v) with the kernel's own centre and scale rows (no allocation per step)."""
@@ -149,7 +189,7 @@ class LinearQAgent:
 
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . x(v) for every action."""
-        return self.weights @ self._features_of(v)
+        return self.acting_weights @ self._features_of(v)
 
     def act(self, v: np.ndarray, epsilon: float) -> int:
         """Epsilon-greedy action: random with probability epsilon, else argmax_a Q."""
@@ -167,14 +207,22 @@ class LinearQAgent:
         if self.solver is not None:
             return self._solve(memory)
         index = memory.sample_indices(self.rng, batch)
+        step = self.step_size()
         if self.update_rule == "sequential":
             # the compiled call Readouts makes for B trials, with one trial
             sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
-                                   self.step_size(), self.gamma, self._opts)  # fmt: skip
+                                   step, self.gamma, self._opts)  # fmt: skip
         else:
-            mean_update(self.weights, memory.trial_arrays(), index, self.step_size(), self.gamma,
+            mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
                         self._opts[-1][self._row], self._scratch)  # fmt: skip
+        self.average(step)
         return all_finite(self.weights)
+
+    def average(self, step: float) -> None:
+        """w_bar += (step / alpha) (w - w_bar) / tau_w, after a minibatch of ``step``."""
+        if self.average_tau and step:
+            rate = np.float32(step / self.alpha / self.average_tau)
+            self.acting_weights += rate * (self.weights - self.acting_weights)
 
     def _solve(self, memory: ReplayMemory) -> bool:
         """The least-squares readout's turn (:mod:`labrl.least_squares`); False if diverged."""
@@ -190,6 +238,8 @@ class LinearQAgent:
             state["target_weights"] = self.target_weights
         if self.solver is not None:
             state["least_squares"] = self.solver.state()
+        if self.average_tau:
+            state["average_weights"] = self.acting_weights
         return state
 
     def load_learner_state(self, state: dict[str, Any] | None) -> None:
@@ -210,6 +260,8 @@ class LinearQAgent:
             self._opts[1][self._row] = state["target_weights"]
         if self.solver is not None and "least_squares" in state:
             self.solver.load_state(state["least_squares"])
+        if self.average_tau:
+            self.acting_weights[:] = state["average_weights"]
 
 
 class FasterUpdate:
@@ -266,8 +318,8 @@ class Readouts:
         capacity: replay memory per trial, transitions.
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
-        target, target_every, nlms, nlms_eps, least_squares, alpha_decay: as
-            :class:`LinearQAgent`, for every trial.
+        target, target_every, nlms, nlms_eps, least_squares, alpha_decay, alpha_zero_at,
+            alpha_shape, alpha_hold, average_tau: as :class:`LinearQAgent`, for every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -289,6 +341,10 @@ class Readouts:
         node_levels: np.ndarray | None = None,
         least_squares: LeastSquaresSettings | None = None,
         alpha_decay: int = 0,
+        alpha_zero_at: int = 0,
+        alpha_shape: str = "linear",
+        alpha_hold: int = 0,
+        average_tau: int = 0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -321,6 +377,10 @@ class Readouts:
                 nlms_eps,
                 least_squares,
                 alpha_decay,
+                alpha_zero_at,
+                alpha_shape,
+                alpha_hold,
+                average_tau,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip
@@ -341,6 +401,7 @@ class Readouts:
             return [i for i in trials if not self.agents[i]._solve(self.memories[i])]
         for i in trials:
             index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
+        steps = [self.agents[i].step_size() for i in trials]
         if self.update_rule == "sequential":
             learners = self._all if len(trials) == len(self._all) else np.asarray(trials, np.int64)
             update = sequential_update_many
@@ -352,7 +413,7 @@ class Readouts:
                     self._faster = (FasterUpdate(update, sequential_update_many_parallel)
                                     if threads else update)  # fmt: skip
                 update = self._faster
-            if self.agents[0].alpha_decay:  # each trial's step from its own minibatch count
+            if self.agents[0].varying_step:  # each trial's step from its own minibatch count
                 for i in learners:  # one trial per call: no threads to choose between
                     sequential_update_many(w, bank.arrays(), index, self._all[i : i + 1],
                                            self.agents[i].step_size(), self.gamma,
@@ -364,4 +425,6 @@ class Readouts:
                 mean_update(w[i], self.memories[i].trial_arrays(), index[i],
                             self.agents[i].step_size(),
                             self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
+        for i, step in zip(trials, steps, strict=True):
+            self.agents[i].average(step)
         return [i for i in trials if not all_finite(w[i])]

@@ -93,6 +93,8 @@ def _play(
                     if epsilon is None
                     else epsilon
                 )
+                if epsilon is None and ag.greedy_when_stopped and t.agent.stopped:
+                    t.epsilon = 0.0  # a readout that no longer learns has nothing to explore for
                 t.steps, t.reward_sum, t.started_s = 0, 0.0, time.perf_counter()
             else:
                 action = t.agent.act(V[i], t.epsilon)
@@ -138,7 +140,7 @@ def _play(
             last = t.episode == t.episodes
             if readouts is not None:
                 if t.episode % run.checkpoint_every == 0 or last:
-                    t.run_dir.save_checkpoint(t.episode, t.agent.weights)
+                    t.run_dir.save_checkpoint(t.episode, t.agent.acting_weights)
                 now = time.monotonic()
                 if t.saved_s is None or now - t.saved_s >= run.state_interval_s or last:
                     t.run_dir.save_state(t.state(backend))

@@ -57,6 +57,7 @@ from labrl.recipe_file import (
     read_recipe_file,
     recipe_error,
 )
+from labrl.recipe_steps import StepSchedule
 
 AWG_VPP = awg_amplitude_vpp()
 
@@ -142,13 +143,12 @@ class BackendSection(BaseModel):
     kind: str = Field("sim", description="sim | dde | awg-osc | a plugin's name")
 
 
-class AgentSection(Section):
-    """Linear Q readout and Q-learning, Eq. (3)-(4) and Methods."""
+class AgentSection(Section, StepSchedule):
+    """Linear Q readout and Q-learning, Eq. (3)-(4) and Methods (its step schedule:
+    :class:`~labrl.recipe_steps.StepSchedule`)."""
 
     alpha: float = Field(4.0e-4, gt=0, le=10, description="step size of Eq. (4)")
     gamma: float = Field(0.995, ge=0, le=1, description="discount rate of Eq. (4)")
-    alpha_decay: int = Field(0, ge=0, description="tau: step alpha / (1 + n / tau) after n "
-                             "minibatches (0: a constant alpha, the paper's)")  # fmt: skip
     memory: int = Field(4000, ge=1, le=10_000_000, description="replay memory, transitions")
     batch: int = Field(256, ge=1, description="minibatch sampled per step")
     learn_start: int | None = Field(
