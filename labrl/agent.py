@@ -67,9 +67,6 @@ class LinearQAgent:
             falls to 0 at T and stays 0: with f = min(max(n - H, 0) / (T - H), 1),
             ``alpha_shape`` "linear": alpha (1 - f); "cosine": alpha (1 + cos(pi f)) / 2;
             0: no such schedule.
-        average_tau: tau_w > 0: act with an exponential average of the live weights,
-            w_bar += (s_n / alpha) (w - w_bar) / tau_w after each minibatch of step s_n (it
-            stops when the step does); Eq. (4) learns on the live w. 0: act with w.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -91,7 +88,6 @@ class LinearQAgent:
         alpha_zero_at: int = 0,
         alpha_shape: str = "linear",
         alpha_hold: int = 0,
-        average_tau: int = 0,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -117,11 +113,6 @@ class LinearQAgent:
             raise ValueError(f"alpha_hold ({alpha_hold}) must be below alpha_zero_at")
         self.alpha_zero_at, self.alpha_hold = alpha_zero_at, alpha_hold
         self.alpha_shape = alpha_shape
-        if average_tau and least_squares is not None:
-            raise ValueError("average_tau averages Eq. (4)'s steps, not a least-squares readout")
-        self.average_tau = average_tau
-        # w_bar, the weights the agent acts with (the live ones unless averaged)
-        self.acting_weights = self.weights.copy() if average_tau else self.weights
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -189,7 +180,7 @@ class LinearQAgent:
 
     def q_values(self, v: np.ndarray) -> np.ndarray:
         """Eq. (3): Q(s, a) = w_a . x(v) for every action."""
-        return self.acting_weights @ self._features_of(v)
+        return self.weights @ self._features_of(v)
 
     def act(self, v: np.ndarray, epsilon: float) -> int:
         """Epsilon-greedy action: random with probability epsilon, else argmax_a Q."""
@@ -215,14 +206,7 @@ class LinearQAgent:
         else:
             mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
                         self._opts[-1][self._row], self._scratch)  # fmt: skip
-        self.average(step)
         return all_finite(self.weights)
-
-    def average(self, step: float) -> None:
-        """w_bar += (step / alpha) (w - w_bar) / tau_w, after a minibatch of ``step``."""
-        if self.average_tau and step:
-            rate = np.float32(step / self.alpha / self.average_tau)
-            self.acting_weights += rate * (self.weights - self.acting_weights)
 
     def _solve(self, memory: ReplayMemory) -> bool:
         """The least-squares readout's turn (:mod:`labrl.least_squares`); False if diverged."""
@@ -238,8 +222,6 @@ class LinearQAgent:
             state["target_weights"] = self.target_weights
         if self.solver is not None:
             state["least_squares"] = self.solver.state()
-        if self.average_tau:
-            state["average_weights"] = self.acting_weights
         return state
 
     def load_learner_state(self, state: dict[str, Any] | None) -> None:
@@ -260,8 +242,6 @@ class LinearQAgent:
             self._opts[1][self._row] = state["target_weights"]
         if self.solver is not None and "least_squares" in state:
             self.solver.load_state(state["least_squares"])
-        if self.average_tau:
-            self.acting_weights[:] = state["average_weights"]
 
 
 class FasterUpdate:
@@ -319,7 +299,7 @@ class Readouts:
         batch: minibatch per step.
         features: one feature map for all trials, or one per trial (same ``bias``).
         target, target_every, nlms, nlms_eps, least_squares, alpha_decay, alpha_zero_at,
-            alpha_shape, alpha_hold, average_tau: as :class:`LinearQAgent`, for every trial.
+            alpha_shape, alpha_hold: as :class:`LinearQAgent`, for every trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -344,7 +324,6 @@ class Readouts:
         alpha_zero_at: int = 0,
         alpha_shape: str = "linear",
         alpha_hold: int = 0,
-        average_tau: int = 0,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -380,7 +359,6 @@ class Readouts:
                 alpha_zero_at,
                 alpha_shape,
                 alpha_hold,
-                average_tau,
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip
@@ -401,7 +379,6 @@ class Readouts:
             return [i for i in trials if not self.agents[i]._solve(self.memories[i])]
         for i in trials:
             index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
-        steps = [self.agents[i].step_size() for i in trials]
         if self.update_rule == "sequential":
             learners = self._all if len(trials) == len(self._all) else np.asarray(trials, np.int64)
             update = sequential_update_many
@@ -425,6 +402,4 @@ class Readouts:
                 mean_update(w[i], self.memories[i].trial_arrays(), index[i],
                             self.agents[i].step_size(),
                             self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
-        for i, step in zip(trials, steps, strict=True):
-            self.agents[i].average(step)
         return [i for i in trials if not all_finite(w[i])]

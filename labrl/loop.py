@@ -140,7 +140,7 @@ def _play(
             last = t.episode == t.episodes
             if readouts is not None:
                 if t.episode % run.checkpoint_every == 0 or last:
-                    t.run_dir.save_checkpoint(t.episode, t.agent.acting_weights)
+                    t.run_dir.save_checkpoint(t.episode, t.agent.weights)
                 now = time.monotonic()
                 if t.saved_s is None or now - t.saved_s >= run.state_interval_s or last:
                     t.run_dir.save_state(t.state(backend))

@@ -1,6 +1,6 @@
 """The recipe keys of Eq. (4)'s step schedule and of how the agent acts on it
 (``agent.alpha_decay``, ``alpha_zero_at``, ``alpha_hold``, ``alpha_shape``,
-``greedy_when_stopped``, ``average_tau``; docs/training.md); part of
+``greedy_when_stopped``; docs/training.md); part of
 :class:`~labrl.recipe.AgentSection`."""
 
 from __future__ import annotations
@@ -27,13 +27,6 @@ class StepSchedule(BaseModel):
         description="with alpha_zero_at: epsilon 0 in the episodes that start after the step "
         "has reached 0 (the readout no longer learns, so nothing is explored for)",
     )
-    average_tau: int = Field(
-        0,
-        ge=0,
-        description="tau_w: act with an exponential average of the weights, w_bar += "
-        "(s_n / alpha) (w - w_bar) / tau_w per minibatch of step s_n; Eq. (4) learns on w "
-        "(0: act with w)",
-    )
     alpha_shape: Literal["linear", "cosine"] = Field(
         "linear",
         description="with alpha_zero_at T: alpha (1 - f) or alpha (1 + cos(pi f)) / 2, "
@@ -46,8 +39,6 @@ class StepSchedule(BaseModel):
             raise ValueError("alpha_decay and alpha_zero_at are two step schedules: choose one")
         if self.greedy_when_stopped and not self.alpha_zero_at:
             raise ValueError("greedy_when_stopped needs a step that stops (alpha_zero_at)")
-        if self.average_tau and getattr(self, "update", None) in ("lstdq", "fqi"):
-            raise ValueError(f"average_tau averages Eq. (4)'s steps, not update {self.update!r}")
         if self.alpha_zero_at and self.alpha_hold >= self.alpha_zero_at:
             raise ValueError(
                 f"alpha_hold ({self.alpha_hold}) must be below alpha_zero_at ({self.alpha_zero_at})"

@@ -147,7 +147,6 @@ def learner_options(recipe: Recipe) -> dict[str, Any]:
         "alpha_zero_at": ag.alpha_zero_at,
         "alpha_shape": ag.alpha_shape,
         "alpha_hold": ag.alpha_hold,
-        "average_tau": ag.average_tau,
     }
 
 
