@@ -1,4 +1,4 @@
-"""The recipe keys of Eq. (4)'s step schedule and of how the agent acts on it
+"""The recipe keys of Eq. (4)'s step schedule and of how the agent explores once it stops
 (``agent.alpha_decay``, ``alpha_zero_at``, ``alpha_hold``, ``alpha_shape``,
 ``greedy_when_stopped``; docs/training.md); part of
 :class:`~labrl.recipe.AgentSection`."""
@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class StepSchedule(BaseModel):
-    """The step after n minibatches, and the weights and epsilon the agent acts with."""
+    """The step after n minibatches, and the epsilon the agent acts with once it stops."""
 
     model_config = ConfigDict(extra="forbid")
 
