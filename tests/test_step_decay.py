@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from labrl.agent import LinearQAgent, Readouts
 from labrl.features import NodeFeatures
@@ -37,23 +38,30 @@ def test_each_minibatch_takes_alpha_over_one_plus_n_over_tau():
     assert constant.step_size() == 0.4 and np.abs(constant.weights - agent.weights).max() > 1e-3
 
 
-def test_readouts_decay_each_trial_as_alone():
+@pytest.mark.parametrize(
+    "schedule", [{"alpha_decay": 3}, {"alpha_zero_at": 5, "alpha_shape": "cosine"}]
+)
+def test_readouts_schedule_each_trial_by_its_own_count(schedule):
+    """Each trial of a group takes its step from its own minibatch count, as alone: the
+    decaying step and the step to 0 (tests/test_step_to_zero.py)."""
     rng = np.random.default_rng(3)
     f = NodeFeatures(center=np.full(N, 0.5, np.float32), bias=True)
     w0 = rng.uniform(-0.1, 0.1, (2, 3, N + 1)).astype(np.float32)
     group = Readouts(w0.copy(), [np.random.default_rng(i) for i in range(2)], 0.3, 0.95,
-                     "sequential", 100, 8, f, nlms=True, alpha_decay=3)  # fmt: skip
+                     "sequential", 100, 8, f, nlms=True, **schedule)  # fmt: skip
     alone = [LinearQAgent(w0[i].copy(), 0.3, 0.95, np.random.default_rng(i), features=f,
-                          nlms=True, alpha_decay=3) for i in range(2)]  # fmt: skip
+                          nlms=True, **schedule) for i in range(2)]  # fmt: skip
     memories = [memory_with(np.random.default_rng(10 + i), 100, N, 3) for i in range(2)]
     for i in range(2):
         group.memories[i].load_state(memories[i].state())
-    for step in range(6):  # trial 1 skips some minibatches: the two counts differ
+    for step in range(7):  # trial 1 skips some minibatches: the two counts differ
         trials = [0, 1] if step % 3 else [0]
         assert group.learn(trials) == []
         for i in trials:
             alone[i].learn(memories[i], 8)
-    assert group.agents[0].updates == 6 and group.agents[1].updates == 4
+    assert group.agents[0].updates == 7 and group.agents[1].updates == 4
+    if "alpha_zero_at" in schedule:  # trial 0 has stopped, trial 1 not yet
+        assert group.agents[0].step_size() == 0.0 and group.agents[1].step_size() > 0.0
     for i in range(2):
         assert np.array_equal(group.weights[i], alone[i].weights)
 

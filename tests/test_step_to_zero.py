@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from labrl.agent import LinearQAgent, Readouts
+from labrl.agent import LinearQAgent
 from labrl.errors import RecipeError
 from labrl.features import NodeFeatures
 from labrl.recipe import load_recipe
@@ -55,29 +55,6 @@ def test_each_minibatch_takes_the_scheduled_step_then_none(shape, hold, step):
         assert agent.step_size() == 0.0
         agent.learn(m, 16)
     assert np.array_equal(agent.weights, stopped)
-
-
-def test_readouts_schedule_each_trial_by_its_own_count():
-    rng = np.random.default_rng(3)
-    f = NodeFeatures(center=np.full(N, 0.5, np.float32), bias=True)
-    w0 = rng.uniform(-0.1, 0.1, (2, 3, N + 1)).astype(np.float32)
-    group = Readouts(w0.copy(), [np.random.default_rng(i) for i in range(2)], 0.3, 0.95,
-                     "sequential", 100, 8, f, nlms=True, alpha_zero_at=5,
-                     alpha_shape="cosine")  # fmt: skip
-    alone = [LinearQAgent(w0[i].copy(), 0.3, 0.95, np.random.default_rng(i), features=f,
-                          nlms=True, alpha_zero_at=5, alpha_shape="cosine")
-             for i in range(2)]  # fmt: skip
-    memories = [memory_with(np.random.default_rng(10 + i), 100, N, 3) for i in range(2)]
-    for i in range(2):
-        group.memories[i].load_state(memories[i].state())
-    for step in range(7):  # trial 1 skips some minibatches: the two counts differ
-        trials = [0, 1] if step % 3 else [0]
-        assert group.learn(trials) == []
-        for i in trials:
-            alone[i].learn(memories[i], 8)
-    assert group.agents[0].step_size() == 0.0 and group.agents[1].step_size() > 0.0
-    for i in range(2):
-        assert np.array_equal(group.weights[i], alone[i].weights)
 
 
 def test_a_resumed_agent_takes_the_step_where_it_left_off():
