@@ -21,6 +21,7 @@ import numpy as np
 
 from labrl.features import NodeFeatures, apply_features
 from labrl.least_squares import LeastSquaresLearner, LeastSquaresSettings
+from labrl.recipe_steps import ReturnStop
 from labrl.replay import ReplayBank, ReplayMemory
 from labrl.update_kernel import (
     MAX_FROM,
@@ -67,6 +68,9 @@ class LinearQAgent:
             falls to 0 at T and stays 0: with f = min(max(n - H, 0) / (T - H), 1),
             ``alpha_shape`` "linear": alpha (1 - f); "cosine": alpha (1 + cos(pi f)) / 2;
             0: no such schedule.
+        return_stop: with ``alpha_zero_at``, the rule that starts the fall from the training
+            returns (:class:`~labrl.recipe_steps.ReturnStop`, fed by the loop): alpha until
+            it fires at n0, then the fall over T - H minibatches from n0; None: from H.
         _opts, _row: set by :class:`Readouts` (its kernel options and this trial's row);
             None: the agent's own (w~, minibatch count, c and s), for one trial.
     """
@@ -88,6 +92,7 @@ class LinearQAgent:
         alpha_zero_at: int = 0,
         alpha_shape: str = "linear",
         alpha_hold: int = 0,
+        return_stop: ReturnStop | None = None,
         *,
         _opts: tuple | None = None,
         _row: int = 0,
@@ -113,6 +118,7 @@ class LinearQAgent:
             raise ValueError(f"alpha_hold ({alpha_hold}) must be below alpha_zero_at")
         self.alpha_zero_at, self.alpha_hold = alpha_zero_at, alpha_hold
         self.alpha_shape = alpha_shape
+        self.return_stop = return_stop
         self.rng = rng
         self.update_rule = update
         self.target, self.target_every = target, target_every
@@ -149,19 +155,34 @@ class LinearQAgent:
         """Whether the step depends on the minibatch count (a decay or a schedule to 0)."""
         return bool(self.alpha_decay or self.alpha_zero_at)
 
+    def _fall(self) -> tuple[int, int] | None:
+        """(start, end) of the fall to 0 in minibatches: (H, T), or (n0, n0 + T - H) once
+        :attr:`return_stop` has fired; None: no fall (yet)."""
+        if not self.alpha_zero_at:
+            return None
+        if self.return_stop is None:
+            return self.alpha_hold, self.alpha_zero_at
+        n0 = self.return_stop.fall_from
+        return None if n0 is None else (n0, n0 + self.alpha_zero_at - self.alpha_hold)
+
     @property
     def stopped(self) -> bool:
         """Whether a step that falls to 0 (``alpha_zero_at``) has reached it."""
-        return bool(self.alpha_zero_at) and self.updates >= self.alpha_zero_at
+        fall = self._fall()
+        return fall is not None and self.updates >= fall[1]
 
     def step_size(self) -> float:
         """The step after n = :attr:`updates` minibatches: with ``alpha_zero_at`` T and
         ``alpha_hold`` H, alpha (1 - f) (linear) or alpha (1 + cos(pi f)) / 2 (cosine),
-        f = min(max(n - H, 0) / (T - H), 1); with ``alpha_decay`` tau, alpha / (1 + n / tau);
-        else alpha."""
+        f = min(max(n - H, 0) / (T - H), 1) (H, T shifted to n0, n0 + T - H by
+        :attr:`return_stop`, alpha until it fires); with ``alpha_decay`` tau,
+        alpha / (1 + n / tau); else alpha."""
         if self.alpha_zero_at:
-            hold = self.alpha_hold
-            f = min(max(self.updates - hold, 0) / (self.alpha_zero_at - hold), 1.0)
+            fall = self._fall()
+            if fall is None:
+                return self.alpha
+            hold, end = fall
+            f = min(max(self.updates - hold, 0) / (end - hold), 1.0)
             if self.alpha_shape == "linear":
                 return self.alpha * (1.0 - f)
             return self.alpha * 0.5 * (1.0 + math.cos(math.pi * f))
@@ -222,6 +243,8 @@ class LinearQAgent:
             state["target_weights"] = self.target_weights
         if self.solver is not None:
             state["least_squares"] = self.solver.state()
+        if self.return_stop is not None:
+            state["return_stop"] = self.return_stop.state()
         return state
 
     def load_learner_state(self, state: dict[str, Any] | None) -> None:
@@ -242,6 +265,8 @@ class LinearQAgent:
             self._opts[1][self._row] = state["target_weights"]
         if self.solver is not None and "least_squares" in state:
             self.solver.load_state(state["least_squares"])
+        if self.return_stop is not None and "return_stop" in state:
+            self.return_stop.load_state(state["return_stop"])
 
 
 class FasterUpdate:
@@ -300,6 +325,7 @@ class Readouts:
         features: one feature map for all trials, or one per trial (same ``bias``).
         target, target_every, nlms, nlms_eps, least_squares, alpha_decay, alpha_zero_at,
             alpha_shape, alpha_hold: as :class:`LinearQAgent`, for every trial.
+        return_stop: as :class:`LinearQAgent`, one fresh copy per trial.
         node_levels: the values the backend's node states take (``node_levels``), so the
             memories store codes (:mod:`labrl.replay`); None: float32.
     """
@@ -324,6 +350,7 @@ class Readouts:
         alpha_zero_at: int = 0,
         alpha_shape: str = "linear",
         alpha_hold: int = 0,
+        return_stop: ReturnStop | None = None,
     ):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)
         n_trials, _, n_feat = self.weights.shape
@@ -359,6 +386,7 @@ class Readouts:
                 alpha_zero_at=alpha_zero_at,
                 alpha_shape=alpha_shape,
                 alpha_hold=alpha_hold,
+                return_stop=None if return_stop is None else return_stop.fresh(),
                 _opts=self._opts,
                 _row=i,
             )  # fmt: skip

@@ -1,12 +1,15 @@
 """The recipe keys of Eq. (4)'s step schedule and of how the agent explores once it stops
 (``agent.alpha_decay``, ``alpha_zero_at``, ``alpha_hold``, ``alpha_shape``,
-``greedy_when_stopped``; docs/training.md); part of
-:class:`~labrl.recipe.AgentSection`."""
+``greedy_when_stopped``, ``stop_window``, ``stop_margin``, ``stop_gain``; docs/training.md);
+part of :class:`~labrl.recipe.AgentSection`. :class:`ReturnStop` is the rule that starts the
+step's fall from the agent's own training returns."""
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -33,6 +36,17 @@ class StepSchedule(BaseModel):
         "f = min(max(n - H, 0) / (T - H), 1) after n minibatches",
     )
 
+    stop_window: int = Field(0, ge=0, description="K > 0, with alpha_zero_at: the fall starts "
+                             "from the training returns, at the first episode end after H "
+                             "minibatches where the mean return of the last K episodes is "
+                             "within stop_margin of its best and that best is stop_gain above "
+                             "the first K episodes' mean; it lasts T - H minibatches (0: the "
+                             "fall starts at H)")  # fmt: skip
+    stop_margin: float = Field(0.0, ge=0, description="m: with stop_window, how far below its "
+                               "best (return units) the last K episodes' mean may be")  # fmt: skip
+    stop_gain: float = Field(0.0, ge=0, description="g: with stop_window, how far the best "
+                             "K-episode mean must be above the first (return units)")  # fmt: skip
+
     @model_validator(mode="after")
     def _one_schedule(self) -> StepSchedule:
         if self.alpha_decay and self.alpha_zero_at:
@@ -43,4 +57,67 @@ class StepSchedule(BaseModel):
             raise ValueError(
                 f"alpha_hold ({self.alpha_hold}) must be below alpha_zero_at ({self.alpha_zero_at})"
             )
+        if self.stop_window and not self.alpha_zero_at:
+            raise ValueError("stop_window needs a step that stops (alpha_zero_at)")
+        if (self.stop_margin or self.stop_gain) and not self.stop_window:
+            raise ValueError("stop_margin and stop_gain need stop_window")
         return self
+
+
+class ReturnStop:
+    """When the step's fall starts, from the returns G of counted training episodes.
+
+    After episode e, M_e is the mean of G over its last K episodes (e >= K), B_e =
+    max(M_K .. M_e) and M_K the first such mean. The fall starts at n0, the minibatch count
+    at the first episode end with n0 >= H, B_e >= M_K + g and M_e >= B_e - m: the last K
+    episodes are near the best this learner has played, and that best is a gain on its
+    start. Nothing changes after that (the state no longer moves).
+    """
+
+    def __init__(self, window: int, margin: float, gain: float, hold: int):
+        self.window, self.margin, self.gain, self.hold = window, margin, gain, hold
+        self.returns: list[float] = []  # the last K returns, oldest first
+        self.first: float | None = None  # M_K
+        self.best: float | None = None  # B_e
+        self.fall_from: int | None = None  # n0, None until the rule fires
+
+    @classmethod
+    def of(cls, schedule: StepSchedule) -> ReturnStop | None:
+        """The rule of a recipe's ``agent`` section, None without ``stop_window``."""
+        if not schedule.stop_window:
+            return None
+        return cls(schedule.stop_window, schedule.stop_margin, schedule.stop_gain,
+                   schedule.alpha_hold)  # fmt: skip
+
+    def fresh(self) -> ReturnStop:
+        """The same rule with nothing observed (one per trial)."""
+        return ReturnStop(self.window, self.margin, self.gain, self.hold)
+
+    def episode_end(self, episode_return: float, updates: int) -> None:
+        """Count one finished training episode's return G, ``updates`` minibatches in."""
+        if self.fall_from is not None:
+            return
+        kept = self.returns[len(self.returns) - self.window + 1 :] if self.window > 1 else []
+        self.returns = [*kept, float(episode_return)]
+        if len(self.returns) < self.window:
+            return
+        mean = math.fsum(self.returns) / self.window
+        self.first = mean if self.first is None else self.first
+        self.best = mean if self.best is None else max(self.best, mean)
+        if (
+            updates >= self.hold
+            and self.best >= self.first + self.gain
+            and mean >= self.best - self.margin
+        ):
+            self.fall_from = int(updates)
+
+    def state(self) -> dict[str, Any]:
+        """What ``--resume`` needs (no pickle: an array, floats, an int or None)."""
+        return {"returns": np.asarray(self.returns, np.float64), "first": self.first,
+                "best": self.best, "fall_from": self.fall_from}  # fmt: skip
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state` returned."""
+        self.returns = [float(g) for g in np.asarray(state["returns"], np.float64)]
+        self.first, self.best = state["first"], state["best"]
+        self.fall_from = None if state["fall_from"] is None else int(state["fall_from"])

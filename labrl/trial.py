@@ -29,6 +29,7 @@ from labrl.readout import (
     save_center,
 )
 from labrl.recipe import Recipe, validate_recipe
+from labrl.recipe_steps import ReturnStop
 from labrl.replay import ReplayMemory
 from labrl.runs import EPISODE_COLUMNS, RunDirectory
 
@@ -147,6 +148,7 @@ def learner_options(recipe: Recipe) -> dict[str, Any]:
         "alpha_zero_at": ag.alpha_zero_at,
         "alpha_shape": ag.alpha_shape,
         "alpha_hold": ag.alpha_hold,
+        "return_stop": ReturnStop.of(ag),
     }
 
 
