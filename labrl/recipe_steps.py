@@ -97,7 +97,9 @@ class ReturnStop:
         """Count one finished training episode's return G, ``updates`` minibatches in."""
         if self.fall_from is not None:
             return
-        kept = self.returns[len(self.returns) - self.window + 1 :] if self.window > 1 else []
+        kept = (
+            self.returns[max(len(self.returns) - self.window + 1, 0) :] if self.window > 1 else []
+        )
         self.returns = [*kept, float(episode_return)]
         if len(self.returns) < self.window:
             return
