@@ -1,6 +1,7 @@
 """The recipe keys of Eq. (4)'s step schedule and of how the agent explores once it stops
 (``agent.alpha_decay``, ``alpha_zero_at``, ``alpha_hold``, ``alpha_shape``,
-``greedy_when_stopped``, ``stop_window``, ``stop_margin``, ``stop_gain``; docs/training.md);
+``greedy_when_stopped``, ``stop_window``, ``stop_margin``, ``stop_gain``, ``stop_patience``;
+docs/training.md);
 part of :class:`~labrl.recipe.AgentSection`. :class:`ReturnStop` is the rule that starts the
 step's fall from the agent's own training returns."""
 
@@ -46,6 +47,8 @@ class StepSchedule(BaseModel):
                                "best (return units) the last K episodes' mean may be")  # fmt: skip
     stop_gain: float = Field(0.0, ge=0, description="g: with stop_window, how far the best "
                              "K-episode mean must be above the first (return units)")  # fmt: skip
+    stop_patience: int = Field(0, ge=0, description="P: with stop_window, episodes the best "
+                               "K-episode mean must have stood unbeaten (0: any)")  # fmt: skip
 
     @model_validator(mode="after")
     def _one_schedule(self) -> StepSchedule:
@@ -59,8 +62,8 @@ class StepSchedule(BaseModel):
             )
         if self.stop_window and not self.alpha_zero_at:
             raise ValueError("stop_window needs a step that stops (alpha_zero_at)")
-        if (self.stop_margin or self.stop_gain) and not self.stop_window:
-            raise ValueError("stop_margin and stop_gain need stop_window")
+        if (self.stop_margin or self.stop_gain or self.stop_patience) and not self.stop_window:
+            raise ValueError("stop_margin, stop_gain and stop_patience need stop_window")
         return self
 
 
@@ -68,14 +71,17 @@ class ReturnStop:
     """When the step's fall starts, from the returns G of counted training episodes.
 
     After episode e, M_e is the mean of G over its last K episodes (e >= K), B_e =
-    max(M_K .. M_e) and M_K the first such mean. The fall starts at n0, the minibatch count
-    at the first episode end with n0 >= H, B_e >= M_K + g and M_e >= B_e - m: the last K
-    episodes are near the best this learner has played, and that best is a gain on its
-    start. Nothing changes after that (the state no longer moves).
+    max(M_K .. M_e) and M_K the first such mean, b_e the episodes since B last rose. The
+    fall starts at n0, the minibatch count at the first episode end with n0 >= H,
+    B_e >= M_K + g, b_e >= P and M_e >= B_e - m: the last K episodes are near the best this
+    learner has played, that best is a gain on its start and has stood for P episodes
+    (learning has levelled off). Nothing changes after that (the state no longer moves).
     """
 
-    def __init__(self, window: int, margin: float, gain: float, hold: int):
+    def __init__(self, window: int, margin: float, gain: float, hold: int, patience: int = 0):
         self.window, self.margin, self.gain, self.hold = window, margin, gain, hold
+        self.patience = patience
+        self.since_best = 0  # b_e
         self.returns: list[float] = []  # the last K returns, oldest first
         self.first: float | None = None  # M_K
         self.best: float | None = None  # B_e
@@ -87,11 +93,11 @@ class ReturnStop:
         if not schedule.stop_window:
             return None
         return cls(schedule.stop_window, schedule.stop_margin, schedule.stop_gain,
-                   schedule.alpha_hold)  # fmt: skip
+                   schedule.alpha_hold, schedule.stop_patience)  # fmt: skip
 
     def fresh(self) -> ReturnStop:
         """The same rule with nothing observed (one per trial)."""
-        return ReturnStop(self.window, self.margin, self.gain, self.hold)
+        return ReturnStop(self.window, self.margin, self.gain, self.hold, self.patience)
 
     def episode_end(self, episode_return: float, updates: int) -> None:
         """Count one finished training episode's return G, ``updates`` minibatches in."""
@@ -105,10 +111,14 @@ class ReturnStop:
             return
         mean = math.fsum(self.returns) / self.window
         self.first = mean if self.first is None else self.first
-        self.best = mean if self.best is None else max(self.best, mean)
+        if self.best is None or mean > self.best:
+            self.best, self.since_best = mean, 0
+        else:
+            self.since_best += 1
         if (
             updates >= self.hold
             and self.best >= self.first + self.gain
+            and self.since_best >= self.patience
             and mean >= self.best - self.margin
         ):
             self.fall_from = int(updates)
@@ -116,10 +126,12 @@ class ReturnStop:
     def state(self) -> dict[str, Any]:
         """What ``--resume`` needs (no pickle: an array, floats, an int or None)."""
         return {"returns": np.asarray(self.returns, np.float64), "first": self.first,
-                "best": self.best, "fall_from": self.fall_from}  # fmt: skip
+                "best": self.best, "since_best": self.since_best,
+                "fall_from": self.fall_from}  # fmt: skip
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state` returned."""
         self.returns = [float(g) for g in np.asarray(state["returns"], np.float64)]
         self.first, self.best = state["first"], state["best"]
+        self.since_best = int(state["since_best"])
         self.fall_from = None if state["fall_from"] is None else int(state["fall_from"])
