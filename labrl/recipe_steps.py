@@ -1,6 +1,7 @@
 """The recipe keys of Eq. (4)'s step schedule and of how the agent explores once it stops
 (``agent.alpha_decay``, ``alpha_zero_at``, ``alpha_hold``, ``alpha_shape``,
-``greedy_when_stopped``, ``stop_window``, ``stop_margin``, ``stop_gain``, ``stop_patience``;
+``greedy_when_stopped``, ``stop_window``, ``stop_margin``, ``stop_gain``, ``stop_patience``,
+``stop_retry``;
 docs/training.md);
 part of :class:`~labrl.recipe.AgentSection`. :class:`ReturnStop` is the rule that starts the
 step's fall from the agent's own training returns."""
@@ -49,6 +50,9 @@ class StepSchedule(BaseModel):
                              "K-episode mean must be above the first (return units)")  # fmt: skip
     stop_patience: int = Field(0, ge=0, description="P: with stop_window, episodes the best "
                                "K-episode mean must have stood unbeaten (0: any)")  # fmt: skip
+    stop_retry: bool = Field(False, description="with stop_window: the first K episodes played "
+                             "with the step at 0 are checked; a mean below the best K-episode "
+                             "mean - m: alpha again until the rule fires again")  # fmt: skip
 
     @model_validator(mode="after")
     def _one_schedule(self) -> StepSchedule:
@@ -62,8 +66,11 @@ class StepSchedule(BaseModel):
             )
         if self.stop_window and not self.alpha_zero_at:
             raise ValueError("stop_window needs a step that stops (alpha_zero_at)")
-        if (self.stop_margin or self.stop_gain or self.stop_patience) and not self.stop_window:
-            raise ValueError("stop_margin, stop_gain and stop_patience need stop_window")
+        rule = self.stop_margin or self.stop_gain or self.stop_patience or self.stop_retry
+        if rule and not self.stop_window:
+            raise ValueError(
+                "stop_margin, stop_gain, stop_patience and stop_retry need stop_window"
+            )
         return self
 
 
@@ -75,17 +82,25 @@ class ReturnStop:
     fall starts at n0, the minibatch count at the first episode end with n0 >= H,
     B_e >= M_K + g, b_e >= P and M_e >= B_e - m: the last K episodes are near the best this
     learner has played, that best is a gain on its start and has stood for P episodes
-    (learning has levelled off). Nothing changes after that (the state no longer moves).
+    (learning has levelled off). With ``retry``, once K episodes have been played with
+    the step at 0 (from n0 + D, D = T - H), their mean M_e is checked: below B_e - m the
+    step returns to alpha and the rule waits to fire again; else the weights are kept.
     """
 
-    def __init__(self, window: int, margin: float, gain: float, hold: int, patience: int = 0):
+    def __init__(self, window: int, margin: float, gain: float, hold: int, patience: int = 0,
+                 fall: int = 1, retry: bool = False):  # fmt: skip
+        self.settings = (window, margin, gain, hold, patience, fall, retry)
         self.window, self.margin, self.gain, self.hold = window, margin, gain, hold
-        self.patience = patience
+        self.patience, self.fall, self.retry = patience, fall, retry
         self.since_best = 0  # b_e
         self.returns: list[float] = []  # the last K returns, oldest first
         self.first: float | None = None  # M_K
         self.best: float | None = None  # B_e
         self.fall_from: int | None = None  # n0, None until the rule fires
+        self.previous = 0  # minibatches at the end of the episode before
+        self.frozen = 0  # episodes played with the step at 0 since n0
+        self.kept = False  # the frozen weights passed the check: nothing moves any more
+        self.retries = 0  # times the step returned to alpha
 
     @classmethod
     def of(cls, schedule: StepSchedule) -> ReturnStop | None:
@@ -93,15 +108,19 @@ class ReturnStop:
         if not schedule.stop_window:
             return None
         return cls(schedule.stop_window, schedule.stop_margin, schedule.stop_gain,
-                   schedule.alpha_hold, schedule.stop_patience)  # fmt: skip
+                   schedule.alpha_hold, schedule.stop_patience,
+                   schedule.alpha_zero_at - schedule.alpha_hold, schedule.stop_retry)  # fmt: skip
 
     def fresh(self) -> ReturnStop:
         """The same rule with nothing observed (one per trial)."""
-        return ReturnStop(self.window, self.margin, self.gain, self.hold, self.patience)
+        return ReturnStop(*self.settings)
 
     def episode_end(self, episode_return: float, updates: int) -> None:
         """Count one finished training episode's return G, ``updates`` minibatches in."""
-        if self.fall_from is not None:
+        n0 = self.fall_from
+        played_stopped = n0 is not None and self.previous >= n0 + self.fall
+        self.previous = int(updates)
+        if self.kept or (n0 is not None and not self.retry):
             return
         kept = (
             self.returns[max(len(self.returns) - self.window + 1, 0) :] if self.window > 1 else []
@@ -115,19 +134,31 @@ class ReturnStop:
             self.best, self.since_best = mean, 0
         else:
             self.since_best += 1
-        if (
-            updates >= self.hold
-            and self.best >= self.first + self.gain
-            and self.since_best >= self.patience
-            and mean >= self.best - self.margin
-        ):
-            self.fall_from = int(updates)
+        if n0 is None:
+            if (
+                updates >= self.hold
+                and self.best >= self.first + self.gain
+                and self.since_best >= self.patience
+                and mean >= self.best - self.margin
+            ):
+                self.fall_from, self.frozen = int(updates), 0
+            return
+        if not played_stopped:
+            return
+        self.frozen += 1
+        if self.frozen < self.window:
+            return
+        if mean >= self.best - self.margin:  # the last K episodes all played the frozen weights
+            self.kept = True
+        else:
+            self.fall_from, self.retries = None, self.retries + 1
 
     def state(self) -> dict[str, Any]:
-        """What ``--resume`` needs (no pickle: an array, floats, an int or None)."""
+        """What ``--resume`` needs (no pickle: an array, floats, ints, bools or None)."""
         return {"returns": np.asarray(self.returns, np.float64), "first": self.first,
-                "best": self.best, "since_best": self.since_best,
-                "fall_from": self.fall_from}  # fmt: skip
+                "best": self.best, "since_best": self.since_best, "fall_from": self.fall_from,
+                "previous": self.previous, "frozen": self.frozen, "kept": self.kept,
+                "retries": self.retries}  # fmt: skip
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state` returned."""
@@ -135,3 +166,5 @@ class ReturnStop:
         self.first, self.best = state["first"], state["best"]
         self.since_best = int(state["since_best"])
         self.fall_from = None if state["fall_from"] is None else int(state["fall_from"])
+        self.previous, self.frozen = int(state["previous"]), int(state["frozen"])
+        self.kept, self.retries = bool(state["kept"]), int(state["retries"])
