@@ -107,8 +107,9 @@ def lockstep_split(
     """Train ``trials`` seeds of ``lab_configs/cartpole_awg_osc.yaml`` in lockstep, timed.
 
     Returns ms per global step: ``step_ms`` in all, ``respond_ms`` in
-    ``respond_batch`` (the round trip of all trials' segments), ``rest_ms`` the
-    training loop's share (env steps, Eq. (3)-(4), records) and
+    ``start_batch`` and ``finish_batch`` (the round trip of all trials' segments
+    but what the loop computes between the two), ``rest_ms`` the training
+    loop's share (env steps, Eq. (3)-(4), records) and
     ``rest_per_trial_ms``; ``steps`` counts the global steps. In this process,
     with numba's threads as a sweep's group has them
     (:func:`labrl.sweep.trial.update_threads`: one on the instruments), run
@@ -132,17 +133,24 @@ def lockstep_split(
     dirs = [RunDirectory.create(out_dir, f"s{s}") for s in seeds]
     with make_backend(recipe, trial_seeds=seeds) as backend:
         backend.warn_nominal = False
-        respond, spent = backend.respond_batch, [0.0, 0]
+        start, finish, spent = backend.start_batch, backend.finish_batch, [0.0, 0]
 
-        def timed(U: np.ndarray, active=None) -> np.ndarray:
+        def timed_start(U: np.ndarray, active=None) -> object:
             t0 = time.perf_counter()
             try:
-                return respond(U, active)
+                return start(U, active)
+            finally:
+                spent[0] += time.perf_counter() - t0
+
+        def timed_finish(pending: object) -> np.ndarray:
+            t0 = time.perf_counter()
+            try:
+                return finish(pending)
             finally:
                 spent[0] += time.perf_counter() - t0
                 spent[1] += 1
 
-        backend.respond_batch = timed
+        backend.start_batch, backend.finish_batch = timed_start, timed_finish
         t0 = time.perf_counter()
         with update_threads(backend):
             train_trials([trial_recipe(recipe, s) for s in seeds], backend, dirs)

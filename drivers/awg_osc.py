@@ -119,6 +119,19 @@ _TIMING_KEYS = (
 )
 
 
+class _PendingBatch:
+    """A round trip :meth:`AwgOscBackend.start_batch` began, for ``finish_batch``."""
+
+    def __init__(self, shape: tuple[int, ...], rows: np.ndarray):
+        self.shape, self.rows = shape, rows
+        self.data = np.zeros(0, np.float32)
+        self.clipped = 0
+        self.inputs = np.zeros((0, shape[1]))
+        self.times: dict[str, float] = {}
+        self.failure: Exception | None = None  # a timeout or lost link, retried when finished
+        self.busy_s = 0.0  # the backend's own time in start_batch
+
+
 class AwgOscBackend(ReservoirBackend):
     """The reservoir as the instruments see it: AWG70002A -> amplifier -> MZM -> PD -> DPO72304SX.
 
@@ -633,6 +646,11 @@ class AwgOscBackend(ReservoirBackend):
 
     def play_and_capture(self, data: np.ndarray, t: dict[str, float] | None = None) -> np.ndarray:
         """Upload the data region, arm, trigger, wait and fetch one record (volts)."""
+        self.start_play(data, t)
+        return self.finish_play(t)
+
+    def start_play(self, data: np.ndarray, t: dict[str, float] | None = None) -> None:
+        """Upload the data region, arm the scope, trigger the AWG; return without waiting."""
         s, awg, scope, lay = self.settings, self.awg, self.scope, self.layout
         if awg is None or scope is None or lay is None or not awg.is_open or not scope.is_open:
             raise ConnectionLost("awg-osc: instruments are not connected")
@@ -643,14 +661,22 @@ class AwgOscBackend(ReservoirBackend):
         t2 = time.perf_counter()
         awg.trigger()
         t3 = time.perf_counter()
+        if t is not None:
+            t["upload_ms"] = (t1 - t0) * 1e3
+            t["arm_ms"] = (t2 - t1) * 1e3
+            t["trigger_ms"] = (t3 - t2) * 1e3
+
+    def finish_play(self, t: dict[str, float] | None = None) -> np.ndarray:
+        """Wait for the acquisition :meth:`start_play` triggered (``*OPC?``), fetch it (volts)."""
+        s, scope = self.settings, self.scope
+        if scope is None or not scope.is_open:
+            raise ConnectionLost("awg-osc: instruments are not connected")
+        t3 = time.perf_counter()
         scope.wait(s.scope.capture_timeout_s)
         t4 = time.perf_counter()
         record = scope.fetch_volts()
         t5 = time.perf_counter()
         if t is not None:
-            t["upload_ms"] = (t1 - t0) * 1e3
-            t["arm_ms"] = (t2 - t1) * 1e3
-            t["trigger_ms"] = (t3 - t2) * 1e3
             t["capture_ms"] = (t4 - t3) * 1e3
             t["fetch_ms"] = (t5 - t4) * 1e3
         return record
@@ -715,9 +741,10 @@ class AwgOscBackend(ReservoirBackend):
         """Node states for one input (retrying a step after a timeout or lost connection)."""
         if not self._opened:
             raise InstrumentError("awg-osc: respond() before open()")
-        t_start = time.perf_counter()
+        t0 = time.perf_counter()
         data, clipped = self.encode(u)
-        return self._round_trip(data, clipped, np.asarray(u)[None], t_start)[0]
+        encode_s = time.perf_counter() - t0
+        return self._round_trip(data, clipped, np.asarray(u)[None], busy_s=encode_s)[0]
 
     def respond_batch(self, U: np.ndarray, active: Any = None) -> np.ndarray:
         """Node states ``(B, N)`` for B inputs ``(B, N)`` in one round trip.
@@ -733,35 +760,73 @@ class AwgOscBackend(ReservoirBackend):
         Raises:
             InputError: more rows than a limit allows (nothing is sent to the AWG output).
         """
+        return self.finish_batch(self.start_batch(U, active))
+
+    def start_batch(self, U: np.ndarray, active: Any = None) -> _PendingBatch:
+        """:meth:`respond_batch` up to the trigger: upload, arm, trigger, then return while
+        the instruments play and acquire; :meth:`finish_batch` waits, fetches and extracts.
+
+        A timeout or lost link here is not raised: :meth:`finish_batch` retries it.
+        """
         if not self._opened:
             raise InstrumentError("awg-osc: respond_batch() before open()")
         U = np.asarray(U, dtype=np.float64)
         if U.ndim != 2 or U.shape[1] != self.n_nodes:
             raise ValueError(f"U: expected shape (B, {self.n_nodes}), got {U.shape}")
         rows = np.arange(U.shape[0]) if active is None else np.asarray(active, dtype=np.int64)
-        out = np.zeros(U.shape)
+        pending = _PendingBatch(U.shape, rows)
         if rows.size == 0:
-            return out
+            return pending
         self.ensure_capacity(int(rows.size))
-        t_start = time.perf_counter()
-        data, clipped = self.encode_batch(U[rows])
-        out[rows] = self._round_trip(data, clipped, U[rows], t_start)
+        t0 = time.perf_counter()
+        pending.data, pending.clipped = self.encode_batch(U[rows])
+        pending.inputs = U[rows]
+        try:
+            self.start_play(pending.data, pending.times)
+        except (ConnectionLost, InstrumentTimeout) as exc:
+            pending.failure = exc
+        pending.busy_s = time.perf_counter() - t0
+        return pending
+
+    def finish_batch(self, pending: _PendingBatch) -> np.ndarray:
+        """The node states ``(B, N)`` of the round trip :meth:`start_batch` began (retried
+        from the upload after a timeout or lost link)."""
+        out = np.zeros(pending.shape)
+        if pending.rows.size:
+            out[pending.rows] = self._round_trip(
+                pending.data, pending.clipped, pending.inputs, pending
+            )
         return out
 
     def _round_trip(
-        self, data: np.ndarray, clipped: int, inputs: np.ndarray, t_start: float
+        self,
+        data: np.ndarray,
+        clipped: int,
+        inputs: np.ndarray,
+        started: _PendingBatch | None = None,
+        busy_s: float = 0.0,
     ) -> np.ndarray:
         """Play ``data`` (the k ``inputs``' segments), capture, extract ``(k, N)``; retried.
 
-        A timeout or lost link is retried after a reconnect; a one-trial step
-        is kept in traces/ every ``trace_every`` steps.
+        ``started``: the play :meth:`start_batch` began, finished here as the
+        first attempt. A timeout or lost link is retried after a reconnect; a
+        one-trial step is kept in traces/ every ``trace_every`` steps.
+        ``step_ms`` counts the backend's own time (``busy_s`` of it before this
+        call, the encoding), not the caller's between :meth:`start_batch` and
+        :meth:`finish_batch`.
         """
+        t_start = time.perf_counter()
         segments = inputs.shape[0]
-        times: dict[str, float] = {}
+        times: dict[str, float] = {} if started is None else started.times
         reconnect_failure: Exception | None = None
         for attempt in range(self.settings.retries + 1):
             try:
-                record = self.play_and_capture(data, times)
+                if attempt == 0 and started is not None:
+                    if started.failure is not None:
+                        raise started.failure
+                    record = self.finish_play(times)
+                else:
+                    record = self.play_and_capture(data, times)
                 break
             except (ConnectionLost, InstrumentTimeout) as exc:
                 self._stats["retries"] += 1
@@ -778,7 +843,8 @@ class AwgOscBackend(ReservoirBackend):
         t_end = time.perf_counter()
         self.last_record = record
         times["extract_ms"] = (t_end - t_ex) * 1e3
-        times["step_ms"] = (t_end - t_start) * 1e3
+        busy_s += started.busy_s if started is not None else 0.0
+        times["step_ms"] = (t_end - t_start + busy_s) * 1e3
         st = self._stats
         for k in _TIMING_KEYS:
             st[k] += times[k]

@@ -374,11 +374,45 @@ class Readouts:
     def learn(self, trials: list[int]) -> list[int]:
         """One minibatch of Eq. (4) for each of ``trials`` (ascending); returns those whose
         weights became non-finite."""
+        self._draw(trials)
+        return self._update(trials)
+
+    def learn_ahead(self, trials: list[int]) -> tuple[list[int], list[int]]:
+        """:meth:`learn` while the newest transitions' v_{n+1} are still being measured
+        (``ReplayMemory.add_pending``): every trial's minibatch is drawn now, and Eq. (4)
+        runs now for each trial whose minibatch does not hold its pending transition.
+
+        Returns (diverged, deferred): :meth:`learn_deferred` of ``deferred`` once the
+        memories are complete. Each trial's weights end bit for bit as with :meth:`learn`
+        after the whole transition was stored: the same draws, the same samples in
+        the same order, only earlier.
+        """
+        if self.update_rule == "least_squares":  # the solver reads every stored transition
+            return [], list(trials)
+        self._draw(trials)
+        ready, deferred = [], []
+        for i in trials:
+            pending = self.memories[i].pending
+            (deferred if pending >= 0 and pending in self._index[i] else ready).append(i)
+        return (self._update(ready) if ready else []), deferred
+
+    def learn_deferred(self, trials: list[int]) -> list[int]:
+        """Eq. (4) for the ``deferred`` trials of :meth:`learn_ahead`, their minibatches as
+        drawn there; returns those whose weights became non-finite."""
+        return self._update(trials)
+
+    def _draw(self, trials: list[int]) -> None:
+        """Each of ``trials``' minibatch, from its own agent's generator."""
+        if self.update_rule == "least_squares":
+            return
+        for i in trials:
+            self._index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
+
+    def _update(self, trials: list[int]) -> list[int]:
+        """Eq. (4) over the drawn minibatches of ``trials`` (ascending); the diverged ones."""
         index, bank, w = self._index, self.bank, self.weights
         if self.update_rule == "least_squares":
             return [i for i in trials if not self.agents[i]._solve(self.memories[i])]
-        for i in trials:
-            index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
         if self.update_rule == "sequential":
             learners = self._all if len(trials) == len(self._all) else np.asarray(trials, np.int64)
             update = sequential_update_many

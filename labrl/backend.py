@@ -182,6 +182,23 @@ class ReservoirBackend(abc.ABC):
             out[i] = self.respond(U[i])
         return out
 
+    def start_batch(self, U: np.ndarray, active: Sequence[int] | None = None) -> Any:
+        """Begin :meth:`respond_batch` of ``U``; :meth:`finish_batch` of what this returns
+        gives its answer: ``finish_batch(start_batch(U, a))`` is ``respond_batch(U, a)``.
+
+        A backend whose answer takes instrument time returns once the
+        instruments are working on it (waveform sent, trigger given), so the
+        caller computes meanwhile (the loop runs Eq. (4) there). The default
+        does all the work in :meth:`finish_batch`. Calls pair up, one pending at
+        a time.
+        """
+        return (np.array(U), None if active is None else list(active))
+
+    def finish_batch(self, pending: Any) -> np.ndarray:
+        """The node states ``(B, N)`` of the inputs :meth:`start_batch` began."""
+        U, active = pending
+        return self.respond_batch(U, active)
+
     # -- records and resume ----------------------------------------------
     def describe(self) -> dict[str, Any]:
         """Identity and settings, stored in the run's meta.json (``trials`` when B > 1)."""

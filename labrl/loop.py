@@ -12,6 +12,10 @@ takes one step::
     memory <- (v_n, a_n, r_{n+1}, v_{n+1}, terminated)
     Eq. (4) over a minibatch of 256 from memory, sample by sample, all trials in one call
 
+Eq. (4) of a trial whose minibatch does not hold the newest transition runs
+while the reservoir answers (``start_batch`` .. ``finish_batch``: on the
+instruments, while they play and acquire); the result is the same.
+
 gymnasium >= 1.0: ``terminated`` does not bootstrap; ``truncated`` (the time
 limit) does unless ``agent.bootstrap_truncated`` is false. Every trial draws
 only from its own generators (:class:`Seeds`), so trial i of a group plays
@@ -105,25 +109,33 @@ def _play(
                 terminal = terminated or (truncated and not bootstrap_truncated)
                 stepped.append((t, action, reward, terminal, terminated or truncated))
             U[i] = t.encoder.encode(obs)
-        # -- the reservoir's answer for every trial, Eq. (1)-(2); float32 from here on
-        # (the replay memory's and the readout's type) whatever the backend returns
-        V_next = np.asarray(backend.respond_batch(U, active), dtype=np.float32)
-        # -- store the transition; Eq. (4) for the trials with enough stored
-        stopped = False
+        # -- store the transitions but v_{n+1}; begin the reservoir's answer for every
+        # trial, Eq. (1)-(2); while the instruments work, Eq. (4) for each trial whose
+        # minibatch does not need the answer (the same draws and results as after it)
+        learners, diverged, deferred = [], [], []
         if readouts is not None:
-            learners = []
             for t, action, reward, terminal, _ in stepped:
-                i = t.index
-                t.memory.add(V[i], action, reward, V_next[i], terminal)
+                t.memory.add_pending(V[t.index], action, reward, terminal)
                 if t.memory.size >= learn_start:
-                    learners.append(i)
-            for i in readouts.learn(learners) if learners else ():
-                t, stopped = trials[i], True
-                t.status = "diverged"
-                t.message = (
-                    f"the readout weights became NaN/inf at step {t.steps}; "
-                    "lower agent.alpha or check the node scale"
-                )
+                    learners.append(t.index)
+        pending = backend.start_batch(U, active)
+        if learners:
+            diverged, deferred = readouts.learn_ahead(learners)
+        # float32 from here on (the replay memory's and the readout's type)
+        V_next = np.asarray(backend.finish_batch(pending), dtype=np.float32)
+        if readouts is not None:
+            for t, *_ in stepped:
+                t.memory.complete(V_next[t.index])
+            if deferred:
+                diverged += readouts.learn_deferred(deferred)
+        stopped = False
+        for i in sorted(diverged):
+            t, stopped = trials[i], True
+            t.status = "diverged"
+            t.message = (
+                f"the readout weights became NaN/inf at step {t.steps}; "
+                "lower agent.alpha or check the node scale"
+            )
         V = V_next
         # -- episode end: record, then checkpoint, then state (rows past the saved
         # state are dropped on resume and re-played, bit for bit on a simulated backend)

@@ -276,6 +276,8 @@ class ReplayMemory:
         self.size = 0
         self.cursor = 0
         self.count = 0  # transitions added since the memory was empty
+        #: position of the transition whose v_{n+1} is not written yet (add_pending), or -1
+        self.pending = -1
         self._open = False  # the newest transition's v_{n+1} may be the next one's v_n
         self._starts: deque[tuple[int, int]] = deque()  # (slot, transition), oldest first
         self._unused = list(range(self.bank.n_slots - 1, self.bank.n_chain - 1, -1))
@@ -330,23 +332,25 @@ class ReplayMemory:
         ``v`` equal (bit for bit) to the previous transition's ``v_next`` is not
         stored again: the transition points at that slot.
         """
+        self.add_pending(v, action, reward, terminated)
+        self.complete(v_next)
+
+    def add_pending(self, v: np.ndarray, action: int, reward: float, terminated: bool) -> int:
+        """:meth:`add` before v_{n+1} is measured: everything but v_{n+1}, which
+        :meth:`complete` writes; returns the transition's position (:attr:`pending`).
+
+        Meanwhile every other stored transition can be learned from: none reads
+        the slot v_{n+1} goes to (it held a transition already overwritten).
+        """
         v = np.ascontiguousarray(v, dtype=np.float32)
-        v_next = np.ascontiguousarray(v_next, dtype=np.float32)
         bank, i, n = self.bank, self.cursor, self.count
         if self._open and _same_bits(v, self._last_next):
             vslot = (n - 1) % bank.n_chain
         else:
             vslot = self._start_slot(n)
             bank.put(self.row, vslot, v)
-        nslot = n % bank.n_chain
-        if bank.codes:
-            bank.put(self.row, nslot, v_next)
-            self._last_next[:] = v_next
-        else:
-            _write(bank.nodes[self.row], nslot, v_next, self._last_next)
-        self._open = True
         self.v_index[i] = vslot
-        self.next_index[i] = nslot
+        self.next_index[i] = n % bank.n_chain
         self.action[i] = action
         self.reward[i] = reward
         self.terminated[i] = terminated
@@ -354,6 +358,22 @@ class ReplayMemory:
         self.count = n + 1
         if self.size < self.capacity:
             self.size += 1
+        self.pending = i
+        return i
+
+    def complete(self, v_next: np.ndarray) -> None:
+        """Write v_{n+1} of the transition :meth:`add_pending` stored."""
+        if self.pending < 0:
+            raise RuntimeError("replay memory: complete() without a pending transition")
+        v_next = np.ascontiguousarray(v_next, dtype=np.float32)
+        bank, nslot = self.bank, self.next_index[self.pending]
+        if bank.codes:
+            bank.put(self.row, nslot, v_next)
+            self._last_next[:] = v_next
+        else:
+            _write(bank.nodes[self.row], nslot, v_next, self._last_next)
+        self._open = True
+        self.pending = -1
 
     def sample_indices(self, rng: np.random.Generator, batch: int) -> np.ndarray:
         """``batch`` indices drawn uniformly with replacement from what is stored."""

@@ -84,3 +84,32 @@ def test_records_are_the_same_with_the_noise_drawn_ahead(monkeypatch):
     assert len(ahead_records) == len(now_records)
     for a, b in zip(ahead_records, now_records, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_the_scope_digitises_an_acquisition_before_curve_asks(monkeypatch):
+    """As the instrument does, the record is digitised as the acquisition completes (on the
+    scope's worker), while the client computes between ``start_batch`` and
+    ``finish_batch``; ``CURVe?`` then only transfers it. The records are the same."""
+    with running_emulator(EmulatorConfig(seed=5)) as emu, _backend(emu) as backend:
+        U = np.random.default_rng(2).uniform(-1, 1, (4, 3, backend.n_nodes))
+        ahead_records = []
+        for u in U:
+            pending = backend.start_batch(u)
+            for _ in range(500):  # no CURVe? yet: the emulator's own time
+                record = emu.scope.record
+                if record is not None and record.cache.get(emu.scope.data_source) is not None:
+                    break
+                time.sleep(0.005)
+            future = record.digitising[emu.scope.data_source]
+            assert future.done() and record.cache[emu.scope.data_source] is future.result()
+            backend.finish_batch(pending)
+            ahead_records.append(backend.last_record.copy())
+    monkeypatch.setattr(ScopeInstrument, "_digitise_ahead", lambda self, record, channel: None)
+    with running_emulator(EmulatorConfig(seed=5)) as emu, _backend(emu) as backend:
+        now_records = []
+        for u in U:
+            backend.respond_batch(u)
+            assert not emu.scope.record.digitising  # digitised when CURVe? asked
+            now_records.append(backend.last_record.copy())
+    for a, b in zip(ahead_records, now_records, strict=True):
+        assert np.array_equal(a, b)

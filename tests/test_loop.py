@@ -81,3 +81,49 @@ def test_ma100_last_is_the_mean_of_the_last_hundred():
     assert ma100_last(returns) == pytest.approx(np.mean(returns[-100:]))
     assert ma100_last(returns[:3]) == pytest.approx(1.0)
     assert np.isnan(ma100_last([]))
+
+
+def test_eq4_runs_while_the_reservoir_answers(tmp_path, monkeypatch):
+    """Between ``start_batch`` and ``finish_batch`` (on the instruments: while they play
+    and acquire) the loop runs Eq. (4) for every trial whose minibatch does not hold the
+    pending transition, and the rest after; the run is the one with all of Eq. (4) after."""
+    import labrl.agent
+
+    overrides = ["run.episodes=12", "agent.memory=400", "agent.batch=32",
+                 "agent.learn_start=32"]  # fmt: skip
+    with monkeypatch.context() as m:  # every Eq. (4) after the answer, as without the split
+        m.setattr(labrl.agent.Readouts, "learn_ahead", lambda self, trials: ([], list(trials)))
+        m.setattr(labrl.agent.Readouts, "learn_deferred", labrl.agent.Readouts.learn)
+        reference, _ = train_run(tmp_path, overrides, "reference")
+    in_flight, updates = [False], {True: 0, False: 0}
+    real_update = labrl.agent.Readouts._update
+
+    def counting_update(self, trials):
+        updates[in_flight[0]] += len(trials)
+        return real_update(self, trials)
+
+    monkeypatch.setattr(labrl.agent.Readouts, "_update", counting_update)
+    recipe = load_recipe(None, overrides)
+    run_dir = RunDirectory.create(tmp_path, "split")
+    with make_backend(recipe) as backend:
+        start, finish = backend.start_batch, backend.finish_batch
+
+        def started(U, active=None):
+            pending = start(U, active)
+            in_flight[0] = True
+            return pending
+
+        def finished(pending):
+            in_flight[0] = False
+            return finish(pending)
+
+        backend.start_batch, backend.finish_batch = started, finished
+        train(recipe, backend, run_dir)
+    steps = sum(int(r["steps"]) for r in run_dir.read_episodes())
+    assert updates[True] + updates[False] == steps - 31  # one minibatch a step from the 32nd
+    assert updates[True] > 0.5 * steps and updates[False] > 0
+    assert run_dir.read_episodes() == [
+        {**r, "wall_s": s["wall_s"]} for r, s in zip(reference.read_episodes(),
+                                                    run_dir.read_episodes(), strict=True)
+    ]  # fmt: skip
+    assert np.array_equal(reference.load_state()["weights"], run_dir.load_state()["weights"])

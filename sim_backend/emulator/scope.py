@@ -54,6 +54,7 @@ emulated (-224).
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,6 +70,7 @@ from .scpi import (
     match_choice,
     nr3,
 )
+from .worker import BackgroundWorker
 
 SRATE_MIN_HZ = 1e3
 SRATE_MAX_HZ = 50e9
@@ -114,6 +116,8 @@ class Record:
     events: list[Acq]
     average: bool
     cache: dict[int, np.ndarray] = field(default_factory=dict)
+    #: channels being digitised on the scope's worker thread (:meth:`ScopeInstrument.codes`)
+    digitising: dict[int, Future] = field(default_factory=dict)
 
 
 class ScopeInstrument(ScpiInstrument):
@@ -137,6 +141,9 @@ class ScopeInstrument(ScpiInstrument):
         self.missed_triggers = 0
         #: The next acquisition's sample noise, drawn while the client is busy (.noise).
         self.noise_ahead = NoiseAhead()
+        #: Digitises a single acquisition's record as it completes, as the instrument does,
+        #: so ``CURVe?`` only transfers it and the client computes meanwhile.
+        self._digitiser = BackgroundWorker("scope-digitise")
         self._peek: np.random.Generator | None = None  # draws from a copy of the bench's state
         self._set_defaults()
         super().__init__()
@@ -243,6 +250,7 @@ class ScopeInstrument(ScpiInstrument):
         self.acq_events = []
         if self.stop_after == "SEQuence":
             self.running = False
+            self._digitise_ahead(self.record, self.data_source)
             self.operation_completed()
         else:
             self.ready_at = at + self.arming_time_s
@@ -295,11 +303,23 @@ class ScopeInstrument(ScpiInstrument):
         return self.trigger_levels[self._source_channel()]
 
     # -- record -> codes -----------------------------------------------------------
+    def _digitise_ahead(self, record: Record, channel: int) -> None:
+        """Start digitising ``channel`` of a just completed record on the worker thread."""
+        record.digitising[channel] = self._digitiser.submit(self._digitise, record, channel)
+
     def codes(self, record: Record, channel: int) -> np.ndarray:
-        """ADC codes of ``channel`` in ``record`` (float for averages), cached."""
+        """ADC codes of ``channel`` in ``record`` (float for averages), cached; the same
+        values whether digitised ahead (:meth:`_digitise_ahead`) or now."""
         hit = record.cache.get(channel)
         if hit is not None:
             return hit
+        ahead = record.digitising.get(channel)
+        if ahead is not None:
+            return ahead.result()
+        return self._digitise(record, channel)
+
+    def _digitise(self, record: Record, channel: int) -> np.ndarray:
+        """The detector channel through the scope's front end and ADC, into ``record.cache``."""
         v = record.vertical[channel]
         dt = 1.0 / record.sample_rate_hz
         sigma = self.optical_bench.noise_volts(channel)
