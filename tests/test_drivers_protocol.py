@@ -206,7 +206,7 @@ def test_arm_deadline_expires():
         t0 = time.monotonic()
         with pytest.raises(InstrumentTimeout, match="TRIGger:STATE.*0.2 s.*ARMED"):
             scope.arm(timeout_s=0.2, interval_s=1e-3)
-        assert 0.19 < time.monotonic() - t0 < 0.6
+        assert 0.19 < time.monotonic() - t0 < 2.0  # the 0.2 s deadline, not the 5 s arming
         assert isinstance(InstrumentTimeout("x"), TimeoutError)
 
 
@@ -217,17 +217,17 @@ def test_opc_deadline_expires_without_trigger(emu):
         t0 = time.monotonic()
         with pytest.raises(InstrumentTimeout, match="no trigger seen"):
             scope.wait(0.3)  # nobody triggers
-        assert 0.29 < time.monotonic() - t0 < 1.0
+        assert 0.29 < time.monotonic() - t0 < 1.9  # the 0.3 s deadline, not the 2 s timeout
         assert scope._res.timeout == 2000  # the session's own timeout is restored
 
 
 def test_reply_delay_beyond_timeout_is_a_timeout(emu):
-    emu.awg.faults = FaultConfig(reply_delay_s=0.6)
+    emu.awg.faults = FaultConfig(reply_delay_s=2.0)
     awg = AWG70002A(emu.awg_resource, timeout_s=0.2)
     t0 = time.monotonic()
     with pytest.raises(InstrumentTimeout):
         awg.open()
-    assert time.monotonic() - t0 < 0.6
+    assert time.monotonic() - t0 < 1.8  # the 0.2 s timeout, not the 2 s reply
     assert not awg.is_open
 
 

@@ -27,17 +27,17 @@ def test_faults_are_off_by_default():
 
 
 def test_reply_delay():
-    with running_emulator(EmulatorConfig(awg_faults=FaultConfig(reply_delay_s=0.4))) as emu:
+    with running_emulator(EmulatorConfig(awg_faults=FaultConfig(reply_delay_s=1.0))) as emu:
         c = RawClient(emu.awg_resource)
         t0 = time.monotonic()
         assert c.query("*IDN?").startswith("TEKTRONIX")
-        assert time.monotonic() - t0 >= 0.4
+        assert time.monotonic() - t0 >= 1.0
         c.close()
         emu.awg.faults = FaultConfig()  # off again at run time
         c = RawClient(emu.awg_resource)
         t0 = time.monotonic()
         c.query("*IDN?")
-        assert time.monotonic() - t0 < 0.3
+        assert time.monotonic() - t0 < 0.8  # not the 1 s delay
         c.close()
 
 
@@ -131,14 +131,14 @@ def test_listens_on_loopback_only_by_default():
 def test_reply_delay_after_n_messages(emu, rm):
     from tests.conftest import open_visa
 
-    emu.awg.faults = FaultConfig(reply_delay_s=0.4, delay_after_commands=2)
+    emu.awg.faults = FaultConfig(reply_delay_s=1.0, delay_after_commands=2)
     awg = open_visa(rm, emu.awg_resource)
     times = []
     for _ in range(4):
         t0 = time.monotonic()
         awg.query("*OPC?")
         times.append(time.monotonic() - t0)
-    assert max(times[:2]) < 0.3 and min(times[2:]) >= 0.4, times
+    assert max(times[:2]) < 0.8 and min(times[2:]) >= 1.0, times
     awg.close()
 
 
