@@ -7,8 +7,10 @@
 # ELM's (||v||^2 about 65 against 220 on sim), so a step of Eq. (4) moves Q by
 # about alpha ||v||^2 = 0.09, as the paper's alpha does on sim; and Eq. (4) from
 # the 32nd stored transition on (episode 2) instead of the 256th (a minibatch's
-# worth, episode ~12; minibatches are drawn with replacement). Reward and the
-# form of Eq. (4) are the paper's.
+# worth, episode ~12; minibatches are drawn with replacement); and a learner that
+# stops: alpha for 16,000 minibatches (about episode 100), then linearly to 0 at
+# 26,000 (about episode 150), and greedy (epsilon 0) in the episodes after that, so
+# a solved policy is not forgotten. Reward and the form of Eq. (4) are the paper's.
 name: cartpole-dde-best
 env:
   kwargs: {sutton_barto_reward: true}
@@ -24,5 +26,8 @@ agent:
   gamma: 0.995
   memory: 60000
   learn_start: 32
+  alpha_hold: 16000
+  alpha_zero_at: 26000
+  greedy_when_stopped: true
 run:
   episodes: 300
