@@ -9,6 +9,7 @@ step's fall from the agent's own training returns."""
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, Literal
 
 import numpy as np
@@ -89,11 +90,10 @@ class ReturnStop:
 
     def __init__(self, window: int, margin: float, gain: float, hold: int, patience: int = 0,
                  fall: int = 1, retry: bool = False):  # fmt: skip
-        self.settings = (window, margin, gain, hold, patience, fall, retry)
         self.window, self.margin, self.gain, self.hold = window, margin, gain, hold
         self.patience, self.fall, self.retry = patience, fall, retry
         self.since_best = 0  # b_e
-        self.returns: list[float] = []  # the last K returns, oldest first
+        self.returns: deque[float] = deque(maxlen=window)  # the last K returns, oldest first
         self.first: float | None = None  # M_K
         self.best: float | None = None  # B_e
         self.fall_from: int | None = None  # n0, None until the rule fires
@@ -113,7 +113,8 @@ class ReturnStop:
 
     def fresh(self) -> ReturnStop:
         """The same rule with nothing observed (one per trial)."""
-        return ReturnStop(*self.settings)
+        return ReturnStop(self.window, self.margin, self.gain, self.hold, self.patience,
+                          self.fall, self.retry)  # fmt: skip
 
     def episode_end(self, episode_return: float, updates: int) -> None:
         """Count one finished training episode's return G, ``updates`` minibatches in."""
@@ -122,10 +123,7 @@ class ReturnStop:
         self.previous = int(updates)
         if self.kept or (n0 is not None and not self.retry):
             return
-        kept = (
-            self.returns[max(len(self.returns) - self.window + 1, 0) :] if self.window > 1 else []
-        )
-        self.returns = [*kept, float(episode_return)]
+        self.returns.append(float(episode_return))
         if len(self.returns) < self.window:
             return
         mean = math.fsum(self.returns) / self.window
@@ -162,7 +160,8 @@ class ReturnStop:
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state` returned."""
-        self.returns = [float(g) for g in np.asarray(state["returns"], np.float64)]
+        self.returns = deque((float(g) for g in np.asarray(state["returns"], np.float64)),
+                             maxlen=self.window)  # fmt: skip
         self.first, self.best = state["first"], state["best"]
         self.since_best = int(state["since_best"])
         self.fall_from = None if state["fall_from"] is None else int(state["fall_from"])

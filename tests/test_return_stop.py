@@ -52,7 +52,7 @@ def test_the_fall_starts_near_the_best_window_after_the_hold_and_a_gain():
     long = ReturnStop(window=20, margin=0.0, gain=1e9, hold=0)
     for k in range(45):  # it keeps the last K returns, oldest first
         long.episode_end(float(k), k)
-        assert long.returns == [float(j) for j in range(max(k - 19, 0), k + 1)]
+        assert list(long.returns) == [float(j) for j in range(max(k - 19, 0), k + 1)]
     assert long.best == pytest.approx(np.mean(np.arange(25, 45)))
     flat = ReturnStop(window=3, margin=5.0, gain=10.0, hold=0)
     for n in range(30):  # a run that never improves on its start never stops
@@ -148,7 +148,7 @@ def test_frozen_weights_that_play_worse_than_the_best_window_learn_again():
     for e, g in enumerate(returns):
         once.episode_end(float(g), 5 * (e + 1))
     assert once.fall_from == 10 and once.retries == 0  # without retry the first stop stays
-    resumed = ReturnStop(*rule.settings)
+    resumed = rule.fresh()
     resumed.load_state(rule.state())
     listed = [{k: getattr(v, "tolist", lambda v=v: v)() for k, v in r.state().items()}
               for r in (rule, resumed)]  # fmt: skip
