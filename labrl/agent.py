@@ -227,6 +227,7 @@ class LinearQAgent:
         else:
             mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
                         self._opts[-1][self._row], self._scratch)  # fmt: skip
+            self._opts[2][self._row] += 1  # the fused kernels count their own minibatches
         return all_finite(self.weights)
 
     def _solve(self, memory: ReplayMemory) -> bool:
@@ -464,4 +465,5 @@ class Readouts:
                 mean_update(w[i], self.memories[i].trial_arrays(), index[i],
                             self.agents[i].step_size(),
                             self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
+                self._opts[2][i] += 1
         return [i for i in trials if not all_finite(w[i])]

@@ -69,3 +69,21 @@ def test_readouts_schedule_each_trial_by_its_own_count(schedule):
 def test_the_recipe_key_reaches_the_agent():
     agent, _ = make_learner(load_recipe(None, ["agent.alpha_decay=5000"]), Seeds(0), 2, 10)
     assert agent.alpha_decay == 5000 and agent.step_size() == agent.alpha
+
+
+def test_the_averaged_update_counts_its_minibatches_for_the_step():
+    """``agent.update: mean`` takes the decaying step too: its count of minibatches grows,
+    alone and in a group, and is what ``step_size`` reads."""
+    rng = np.random.default_rng(5)
+    m = memory_with(rng, 60, N, 2)
+    w0 = rng.uniform(-0.1, 0.1, (2, N)).astype(np.float32)
+    agent = LinearQAgent(w0.copy(), 0.2, 0.9, np.random.default_rng(1), "mean", alpha_decay=4)
+    group = Readouts(w0[None].copy(), [np.random.default_rng(1)], 0.2, 0.9, "mean", 60, 8,
+                     alpha_decay=4)  # fmt: skip
+    group.memories[0].load_state(m.state())
+    for n in range(3):
+        assert agent.step_size() == group.agents[0].step_size() == 0.2 / (1 + n / 4)
+        agent.learn(m, 8)
+        assert group.learn([0]) == []
+    assert agent.updates == group.agents[0].updates == 3
+    assert np.array_equal(agent.weights, group.weights[0])
