@@ -225,8 +225,9 @@ class LinearQAgent:
             sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
                                    step, self.gamma, self._opts)  # fmt: skip
         else:
-            mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
-                        self._opts[-1][self._row], self._scratch)  # fmt: skip
+            if step:  # a stopped step (0) cannot move the weights
+                mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
+                            self._opts[-1][self._row], self._scratch)  # fmt: skip
             self._opts[2][self._row] += 1  # the fused kernels count their own minibatches
         return all_finite(self.weights)
 
@@ -462,8 +463,9 @@ class Readouts:
                 update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:
-                mean_update(w[i], self.memories[i].trial_arrays(), index[i],
-                            self.agents[i].step_size(),
-                            self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
+                step = self.agents[i].step_size()
+                if step:  # a stopped step (0) cannot move the weights
+                    mean_update(w[i], self.memories[i].trial_arrays(), index[i], step,
+                                self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
                 self._opts[2][i] += 1
         return [i for i in trials if not all_finite(w[i])]

@@ -350,6 +350,8 @@ def _update_trial(
     if max_from != 0 and updates[t] % target_every == 0:
         target_weights[t][:] = weights[t]  # refresh w~ before minibatches 0, K, 2K, ...
     updates[t] += 1
+    if alpha == 0.0:  # a step schedule that has stopped: the weights cannot move
+        return
     mem = _trial_memory(memory, t)
     if not plain:
         general_update(weights[t], target_weights[t], mem, index[t], alpha, gamma, center[t],
