@@ -190,9 +190,9 @@ class ReservoirBackend(abc.ABC):
         instruments are working on it (waveform sent, trigger given), so the
         caller computes meanwhile (the loop runs Eq. (4) there). The default
         does all the work in :meth:`finish_batch`. Calls pair up, one pending at
-        a time.
+        a time, and ``U`` is not changed in between (it is not copied).
         """
-        return (np.array(U), None if active is None else list(active))
+        return U, active
 
     def finish_batch(self, pending: Any) -> np.ndarray:
         """The node states ``(B, N)`` of the inputs :meth:`start_batch` began."""
