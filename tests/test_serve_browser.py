@@ -26,6 +26,10 @@ from pathlib import Path
 import pytest
 from conftest import LAB_CONFIGS, QUICK, ROOT, emulator_addresses, labrl_cmd, run_labrl
 
+# the index test counts the runs and the sweep the tests before it made in the module's
+# one served root: all of them in one xdist worker (README's `-n 2 --dist loadgroup`)
+pytestmark = pytest.mark.xdist_group("serve_browser")
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
 FIGURES = ROOT / "docs" / "figures"
