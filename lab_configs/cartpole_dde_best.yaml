@@ -10,7 +10,10 @@
 # worth, episode ~12; minibatches are drawn with replacement); and a learner that
 # stops: alpha for 16,000 minibatches (about episode 100), then linearly to 0 at
 # 26,000 (about episode 150), and greedy (epsilon 0) in the episodes after that, so
-# a solved policy is not forgotten. Reward and the form of Eq. (4) are the paper's.
+# a solved policy is not forgotten; and epsilon decaying at k 0.06 per episode
+# instead of the paper's 0.04 (epsilon about 0.31 instead of 0.46 at episode 20,
+# 0.10 instead of 0.21 at episode 40), so fewer of episodes 21-40 fail on random
+# actions (fifth pass). Reward and the form of Eq. (4) are the paper's.
 name: cartpole-dde-best
 env:
   kwargs: {sutton_barto_reward: true}
@@ -29,5 +32,6 @@ agent:
   alpha_hold: 16000
   alpha_zero_at: 26000
   greedy_when_stopped: true
+  epsilon_decay: 0.06
 run:
   episodes: 300
