@@ -54,7 +54,7 @@ emulated (-224).
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,7 +70,6 @@ from .scpi import (
     match_choice,
     nr3,
 )
-from .worker import BackgroundWorker
 
 SRATE_MIN_HZ = 1e3
 SRATE_MAX_HZ = 50e9
@@ -143,7 +142,8 @@ class ScopeInstrument(ScpiInstrument):
         self.noise_ahead = NoiseAhead()
         #: Digitises a single acquisition's record as it completes, as the instrument does,
         #: so ``CURVe?`` only transfers it and the client computes meanwhile.
-        self._digitiser = BackgroundWorker("scope-digitise")
+        #: One thread, jobs in order; it ends when the scope is collected.
+        self._digitiser = ThreadPoolExecutor(1, thread_name_prefix="scope-digitise")
         self._peek: np.random.Generator | None = None  # draws from a copy of the bench's state
         self._set_defaults()
         super().__init__()
