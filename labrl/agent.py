@@ -225,11 +225,22 @@ class LinearQAgent:
             sequential_update_many(self.weights[None], memory.arrays(), index[None], self._one,
                                    step, self.gamma, self._opts)  # fmt: skip
         else:
-            if step:  # a stopped step (0) cannot move the weights
-                mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
-                            self._opts[-1][self._row], self._scratch)  # fmt: skip
-            self._opts[2][self._row] += 1  # the fused kernels count their own minibatches
+            self._mean_minibatch(memory, index)
         return all_finite(self.weights)
+
+    def _mean_minibatch(self, memory: ReplayMemory, index: np.ndarray) -> None:
+        """``update: mean`` over the minibatch ``index``, counted for the step schedule (the
+        fused kernels count their own); a stopped step (0) does not call the kernel."""
+        step = self.step_size()
+        if step:
+            mean_update(self.weights, memory.trial_arrays(), index, step, self.gamma,
+                        self._opts[-1][self._row], self._scratch)  # fmt: skip
+        self._opts[2][self._row] += 1
+
+    def episode_end(self, episode_return: float) -> None:
+        """A counted training episode's return, for :attr:`return_stop` (if any)."""
+        if self.return_stop is not None:
+            self.return_stop.episode_end(episode_return, self.updates)
 
     def _solve(self, memory: ReplayMemory) -> bool:
         """The least-squares readout's turn (:mod:`labrl.least_squares`); False if diverged."""
@@ -398,7 +409,6 @@ class Readouts:
         self.memories = self.bank.memories()
         self._index = np.zeros((n_trials, batch), dtype=np.int64)
         self._all = np.arange(n_trials, dtype=np.int64)
-        self._scratch = np.zeros_like(self.weights[0])
         self._faster: Callable | None = None  # the group update, chosen when two first learn
 
     def learn(self, trials: list[int]) -> list[int]:
@@ -463,9 +473,5 @@ class Readouts:
                 update(w, bank.arrays(), index, learners, self.alpha, self.gamma, self._opts)
         else:
             for i in trials:
-                step = self.agents[i].step_size()
-                if step:  # a stopped step (0) cannot move the weights
-                    mean_update(w[i], self.memories[i].trial_arrays(), index[i], step,
-                                self.gamma, self._opts[-1][i], self._scratch)  # fmt: skip
-                self._opts[2][i] += 1
+                self.agents[i]._mean_minibatch(self.memories[i], index[i])
         return [i for i in trials if not all_finite(w[i])]

@@ -148,8 +148,8 @@ def _play(
                 time.perf_counter() - t.started_s, t.total_steps, backend.episode_stats(),
             )  # fmt: skip
             t.run_dir.append_episode(row)
-            if readouts is not None and t.agent.return_stop is not None:
-                t.agent.return_stop.episode_end(t.reward_sum, t.agent.updates)  # before the state
+            if readouts is not None:
+                t.agent.episode_end(t.reward_sum)  # before the state is saved
             t.episode += 1
             last = t.episode == t.episodes
             if readouts is not None:
