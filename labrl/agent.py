@@ -11,6 +11,7 @@ call per step; :class:`LinearQAgent` is one readout.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -283,39 +284,46 @@ class LinearQAgent:
 
 
 class FasterUpdate:
-    """Picks the faster of two calls that give the same result: the serial and the threaded
-    multi-trial Eq. (4) update (bit for bit the same weights either way).
+    """Picks the fastest of several calls that give the same result: the multi-trial Eq. (4)
+    update serial or on numba's threads, each with or without loading the minibatches'
+    rows first (``touch``; bit for bit the same weights every way).
 
-    Which is faster depends on what else the cores do (on 2 cores shared with an
-    emulator or other runs the threaded update can be 3x slower, docs/benchmarks.md),
-    so the choice is measured where it runs: ``probes`` timed calls of each,
-    alternating, after one untimed warm-up call of each (the thread pool's start), then
-    the one with the lower median for the next ``keep`` calls, then measured again.
+    Which is fastest depends on what else the cores do (on 2 cores shared with an
+    emulator or other runs the threaded update can be 3x slower, docs/benchmarks.md)
+    and on where the memories live (touching the rows first halves the update of
+    memories out of cache and slows one that fits), so the choice is measured where
+    it runs: ``probes`` timed calls of each, in turn, after one untimed warm-up call
+    of each (the thread pool's start), then the one with the lowest median for the
+    next ``keep`` calls, then measured again.
     """
 
-    def __init__(self, serial: Callable, threaded: Callable, probes: int = 5, keep: int = 2000):
-        self.variants = (serial, threaded)
+    def __init__(self, *variants: Callable, probes: int = 5, keep: int = 2000):
+        if len(variants) < 2:
+            raise ValueError("FasterUpdate: give at least two variants")
+        self.variants = variants
         self.probes, self.keep = probes, keep
-        self._times: tuple[list[float], list[float]] = ([], [])
+        self._times: list[list[float]] = [[] for _ in variants]
         self._calls = 0  # since the last measurement began
-        self.choice: int | None = None  # 0 serial, 1 threaded; None while measuring
+        self.choice: int | None = None  # the index of the variant in use; None while measuring
 
     def __call__(self, *args: Any) -> None:
         if self.choice is not None:
             self.variants[self.choice](*args)
             self._calls += 1
             if self._calls >= self.keep:
-                self.choice, self._calls, self._times = None, 0, ([], [])
+                self.choice, self._calls = None, 0
+                self._times = [[] for _ in self.variants]
             return
-        k = self._calls % 2
+        n = len(self.variants)
+        k = self._calls % n
         t0 = time.perf_counter()
         self.variants[k](*args)
-        if self._calls >= 2:  # the first call of each is a warm-up
+        if self._calls >= n:  # the first call of each is a warm-up
             self._times[k].append(time.perf_counter() - t0)
         self._calls += 1
-        if len(self._times[1]) >= self.probes:
-            serial, threaded = (float(np.median(t)) for t in self._times)
-            self.choice, self._calls = int(threaded < serial), 0
+        if len(self._times[-1]) >= self.probes:
+            self.choice = int(np.argmin([np.median(t) for t in self._times]))
+            self._calls = 0
 
 
 class Readouts:
@@ -448,6 +456,15 @@ class Readouts:
         for i in trials:
             self._index[i] = self.memories[i].sample_indices(self.agents[i].rng, self.batch)
 
+    @staticmethod
+    def _group_updates() -> list[Callable]:
+        """The ways to run Eq. (4) for several trials, all bit for bit the same: serial,
+        and on numba's threads if there are two; each plain and touching the rows first."""
+        ways = [sequential_update_many]
+        if numba.get_num_threads() > 1:
+            ways.append(sequential_update_many_parallel)
+        return [functools.partial(f, touch=t) for f in ways for t in (False, True)]
+
     def _update(self, trials: list[int]) -> list[int]:
         """Eq. (4) over the drawn minibatches of ``trials`` (ascending); the diverged ones."""
         index, bank, w = self._index, self.bank, self.weights
@@ -457,12 +474,10 @@ class Readouts:
             learners = self._all if len(trials) == len(self._all) else np.asarray(trials, np.int64)
             update = sequential_update_many
             if len(trials) > 1:
-                # numba's threads (NUMBA_NUM_THREADS; a sweep worker gets its share of
-                # the cores) may split the trials' updates, where that is measured faster
+                # touching the rows first and numba's threads (NUMBA_NUM_THREADS; a sweep
+                # worker gets its share of the cores) may each be faster: measured
                 if self._faster is None:
-                    threads = numba.get_num_threads() > 1
-                    self._faster = (FasterUpdate(update, sequential_update_many_parallel)
-                                    if threads else update)  # fmt: skip
+                    self._faster = FasterUpdate(*self._group_updates())
                 update = self._faster
             if self.agents[0].varying_step:  # each trial's step from its own minibatch count
                 for i in learners:  # one trial per call: no threads to choose between

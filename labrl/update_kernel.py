@@ -339,25 +339,52 @@ def _trial_memory(memory: tuple, t: int) -> tuple:
 
 
 @njit(cache=True, nogil=True)
+def touch_minibatch(memory: tuple, index: np.ndarray) -> np.float32:
+    """Load one value of each 64-byte line of the minibatch's rows, v and v' of every
+    sampled transition, and return their sum (so the loads are kept).
+
+    Eq. (4) is sequential: the kernel reaches sample j+1's rows only after sample
+    j's step, so rows that are not in the caches (lockstep trials' memories, tens
+    of MB) arrive one at a time, each a main-memory latency. These loads are
+    independent of each other, so the CPU has many of them in flight; the kernel
+    then finds the rows in L2 (a minibatch: 0.3 MB of uint8 codes, 0.6 MB of
+    uint16). The weights do not depend on it.
+    """
+    nodes, _, v_index, next_index, _, _, _ = memory
+    n = nodes.shape[1]
+    line = max(1, 64 // nodes.itemsize)
+    acc = np.float32(0.0)
+    for j in range(index.shape[0]):
+        k = index[j]
+        for row in (nodes[v_index[k]], nodes[next_index[k]]):
+            for i in range(0, n, line):
+                acc += np.float32(row[i])
+            acc += np.float32(row[n - 1])
+    return acc
+
+
+@njit(cache=True, nogil=True)
 def _update_trial(
     weights: np.ndarray, memory: tuple, index: np.ndarray, t: int, alpha: float, gamma: float,
-    opts: tuple,
-) -> None:  # fmt: skip
+    opts: tuple, touch: bool,
+) -> np.float32:  # fmt: skip
     """Trial ``t``'s minibatch: Eq. (4) with the fused kernel for its number of actions
-    (``plain``), or with the options of :func:`options` through :func:`general_update`."""
+    (``plain``), or with the options of :func:`options` through :func:`general_update`;
+    after :func:`touch_minibatch` if ``touch`` (returns its sum, else 0)."""
     (plain, target_weights, updates, target_every, center, scale, bias, max_from, nlms,
      nlms_eps, scratch) = opts  # fmt: skip
     if max_from != 0 and updates[t] % target_every == 0:
         target_weights[t][:] = weights[t]  # refresh w~ before minibatches 0, K, 2K, ...
     updates[t] += 1
     if alpha == 0.0:  # a step schedule that has stopped: the weights cannot move
-        return
+        return np.float32(0.0)
     mem = _trial_memory(memory, t)
+    touched = touch_minibatch(mem, index[t]) if touch else np.float32(0.0)
     if not plain:
         general_update(weights[t], target_weights[t], mem, index[t], alpha, gamma, center[t],
                        scale[t], bias, max_from, nlms, nlms_eps, scratch[t, 0],
                        scratch[t, 1])  # fmt: skip
-        return
+        return touched
     n_actions = weights.shape[1]
     if n_actions == 2:
         sequential_update_2(weights[t], mem, index[t], alpha, gamma, scratch[t])
@@ -365,13 +392,14 @@ def _update_trial(
         sequential_update_3(weights[t], mem, index[t], alpha, gamma, scratch[t])
     else:
         sequential_update(weights[t], mem, index[t], alpha, gamma, scratch[t])
+    return touched
 
 
 @njit(cache=True, nogil=True)
 def sequential_update_many(
     weights: np.ndarray, memory: tuple, index: np.ndarray, learners: np.ndarray, alpha: float,
-    gamma: float, opts: tuple,
-) -> None:  # fmt: skip
+    gamma: float, opts: tuple, touch: bool = False,
+) -> np.float32:  # fmt: skip
     """Eq. (4) for several trials in one call (lockstep trials, ``labrl.agent.Readouts``).
 
     ``weights`` (T, A, F); ``memory`` a :class:`~labrl.replay.ReplayBank`'s
@@ -382,17 +410,22 @@ def sequential_update_many(
     and the learner's settings. With the paper's settings (``plain``) each
     trial runs the fused Eq. (4) kernel for its number of actions; otherwise
     :func:`general_update`. Each trial runs the kernel a single trial runs,
-    so results are identical.
+    so results are identical. ``touch``: each trial's rows are first loaded
+    by :func:`touch_minibatch` (the same weights; faster where the memories
+    are out of cache, ``labrl.agent.FasterUpdate`` measures it); returns the
+    touched sum.
     """
+    touched = np.float32(0.0)
     for j in range(learners.shape[0]):
-        _update_trial(weights, memory, index, learners[j], alpha, gamma, opts)
+        touched += _update_trial(weights, memory, index, learners[j], alpha, gamma, opts, touch)
+    return touched
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def sequential_update_many_parallel(
     weights: np.ndarray, memory: tuple, index: np.ndarray, learners: np.ndarray, alpha: float,
-    gamma: float, opts: tuple,
-) -> None:  # fmt: skip
+    gamma: float, opts: tuple, touch: bool = False,
+) -> np.float32:  # fmt: skip
     """``sequential_update_many`` with the trials spread over numba's threads.
 
     Trials are independent and each runs whole on one thread with the same
@@ -400,8 +433,10 @@ def sequential_update_many_parallel(
     when the trials' memories do not fit in cache: each core then brings its
     own share of memory bandwidth (benchmarks/update_memory.py).
     """
+    touched = np.float32(0.0)
     for j in prange(learners.shape[0]):
-        _update_trial(weights, memory, index, learners[j], alpha, gamma, opts)
+        touched += _update_trial(weights, memory, index, learners[j], alpha, gamma, opts, touch)
+    return touched
 
 
 def options(

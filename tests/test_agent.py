@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 
@@ -191,3 +192,50 @@ def test_the_group_update_runs_the_variant_measured_faster_and_measures_again():
     for j in range(8):
         choose(j)
     assert choose.choice == 0
+
+
+def test_the_group_update_picks_the_fastest_of_several_variants():
+    """With four variants (serial or threaded, touching the rows or not) each gets a warm-up
+    and the probes in turn, and the fastest is kept, wherever it is in the list."""
+    import time
+
+    from labrl.agent import FasterUpdate
+
+    calls = [0, 0, 0, 0]
+
+    def variant(k: int, pause_s: float):
+        def run(*args):
+            calls[k] += 1
+            time.sleep(pause_s)
+
+        return run
+
+    choose = FasterUpdate(*(variant(k, p) for k, p in enumerate([0.004, 0.006, 0.0, 0.003])),
+                          probes=2, keep=5)  # fmt: skip
+    for j in range(4 + 4 * 2):
+        choose(j)
+    assert calls == [3, 3, 3, 3] and choose.choice == 2
+    with pytest.raises(ValueError, match="at least two"):
+        FasterUpdate(variant(0, 0.0))
+
+
+def test_a_group_of_trials_measures_each_way_to_run_its_update():
+    """Readouts offers FasterUpdate the serial update and, with two numba threads, the
+    threaded one, each plain and touching the rows first."""
+    import functools
+
+    from labrl.agent import Readouts
+    from labrl.update_kernel import sequential_update_many, sequential_update_many_parallel
+
+    before = numba.get_num_threads()
+    try:
+        both = [sequential_update_many, sequential_update_many_parallel]
+        for threads, funcs in ((1, both[:1]), (2, both)):
+            numba.set_num_threads(threads)
+            ways = Readouts._group_updates()
+            assert [(w.func, w.keywords) for w in ways] == [
+                (f, {"touch": t}) for f in funcs for t in (False, True)
+            ]
+            assert all(isinstance(w, functools.partial) for w in ways)
+    finally:
+        numba.set_num_threads(before)

@@ -25,6 +25,7 @@ from labrl.update_kernel import (
     sequential_update_many,
     sequential_update_many_parallel,
 )
+from sim_backend.elm import adc_output_levels
 from tests.conftest import LAB_CONFIGS, ROOT
 
 #: episodes.csv columns that do not depend on timing
@@ -101,6 +102,62 @@ def test_batch_kernel_is_bitwise_the_single_kernel(update_many):
             sequential_update_2(one, mems[i].trial_arrays(), idx[i], 4e-4, 0.995,
                                 np.zeros((2, n), np.float32))  # fmt: skip
         assert np.array_equal(many[i], one), i
+
+
+#: node levels of the three storages: float32, sim's uint8 ADC codes, awg-osc's uint16 code sums
+STORAGES = {
+    "float32": None,
+    "uint8": adc_output_levels(8),
+    "uint16": (np.arange(3571) * 2.0**-12).astype(np.float32),
+}
+
+
+@pytest.mark.parametrize("storage", list(STORAGES))
+@pytest.mark.parametrize("n_actions", [2, 3])
+def test_touching_the_minibatch_rows_first_moves_no_weight(storage, n_actions):
+    """touch=True loads every 64-byte line of the sampled v and v' rows before Eq. (4) (its
+    sum proves which rows it read) and leaves every weight bit for bit as without it."""
+    rng = np.random.default_rng(1)
+    t, m, n = 3, 200, 600
+    levels = STORAGES[storage]
+    bank = ReplayBank(t, m, n, levels)
+    assert bank.nodes.dtype == {"float32": np.float32, "uint8": np.uint8,
+                                "uint16": np.uint16}[storage]  # fmt: skip
+    mems = bank.memories()
+
+    def vector() -> np.ndarray:
+        if levels is None:
+            return rng.random(n, dtype=np.float32)
+        return levels[rng.integers(0, levels.size, n)]
+
+    for i, _ in np.ndindex(t, m):
+        mems[i].add(vector(), int(rng.integers(0, n_actions)), -float(rng.random() < 0.1),
+                    vector(), bool(rng.random() < 0.05))  # fmt: skip
+    idx = rng.integers(0, m, (t, 256))
+    learners = np.array([0, 2])
+    w = rng.uniform(-0.1, 0.1, (t, n_actions, n)).astype(np.float32)
+    nodes, _, v_index, next_index, *_ = bank.arrays()
+    line = 64 // nodes.itemsize
+    expected = np.float32(0.0)
+    for i in learners:  # the kernel's order of float32 sums: each trial's, then their sum
+        trial = np.float32(0.0)
+        for k in idx[i]:
+            for slot in (v_index[i, k], next_index[i, k]):
+                for x in [*nodes[i, slot, ::line], nodes[i, slot, -1]]:
+                    trial += np.float32(x)
+        expected += trial
+    for update_many in (sequential_update_many, sequential_update_many_parallel):
+        plain, touched = w.copy(), w.copy()
+        assert update_many(plain, bank.arrays(), idx, learners, 4e-4, 0.995,
+                           options(plain)) == 0  # fmt: skip
+        got = update_many(touched, bank.arrays(), idx, learners, 4e-4, 0.995, options(touched),
+                          True)  # fmt: skip
+        assert np.array_equal(plain, touched)
+        assert not np.array_equal(plain, w)  # Eq. (4) did move them
+        if update_many is sequential_update_many:  # the threads add the trials' sums in any order
+            assert got == expected
+        else:
+            assert got == pytest.approx(float(expected), rel=1e-5)
 
 
 MOUNTAINCAR = ["env.id=MountainCar-v0", "env.kwargs={}", "agent.alpha=1e-5", "run.episodes=12"]
