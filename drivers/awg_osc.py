@@ -189,7 +189,7 @@ class AwgOscBackend(ReservoirBackend):
         #: AWG waveform length limits read at open: LMINimum, LMAXimum, GRANularity.
         self.awg_length_limits: tuple[int, int, int] | None = None
         self._reset_stats()
-        self.last_record: np.ndarray | None = None
+        self._last_codes: np.ndarray | None = None  # the last step's record, as CURVe? gave it
         self.last_start: int | None = None
         # Step and episode counts of the run, for traces/ (kept in get_state for --resume).
         self._run_steps = 0
@@ -650,31 +650,46 @@ class AwgOscBackend(ReservoirBackend):
         return self.finish_play(t)
 
     def start_play(self, data: np.ndarray, t: dict[str, float] | None = None) -> None:
-        """Upload the data region, arm the scope, trigger the AWG; return without waiting."""
+        """Upload the data region, then start arming the scope (``ACQuire:STATE ON``);
+        return while it re-arms. :meth:`finish_play` triggers once it is READY.
+
+        The waveform is in play memory before the scope is armed, so no trigger can
+        capture the step before. The re-arm (1 ms on the emulator, milliseconds on a
+        DPO70000) is the window the caller's Eq. (4) fills (``start_batch``).
+        """
         s, awg, scope, lay = self.settings, self.awg, self.scope, self.layout
         if awg is None or scope is None or lay is None or not awg.is_open or not scope.is_open:
             raise ConnectionLost("awg-osc: instruments are not connected")
         t0 = time.perf_counter()
         awg.upload_waveform(s.awg.waveform, data, start=lay.data_start)
         t1 = time.perf_counter()
-        scope.arm(s.scope.arm_timeout_s, s.scope.poll_interval_s)
+        scope.start_arming()
+        t2 = time.perf_counter()
+        if t is not None:
+            t["upload_ms"] = (t1 - t0) * 1e3
+            t["arm_ms"] = (t2 - t1) * 1e3
+
+    def finish_play(self, t: dict[str, float] | None = None) -> np.ndarray:
+        """Wait until the scope :meth:`start_play` armed is READY, trigger the AWG, wait for
+        the acquisition (``*OPC?``) and fetch it (volts)."""
+        return self.scope.volts(self._finish_play_codes(t))
+
+    def _finish_play_codes(self, t: dict[str, float] | None = None) -> np.ndarray:
+        """:meth:`finish_play`, the record as ``CURVe?`` gave its codes."""
+        s, awg, scope = self.settings, self.awg, self.scope
+        if awg is None or scope is None or not awg.is_open or not scope.is_open:
+            raise ConnectionLost("awg-osc: instruments are not connected")
+        t1 = time.perf_counter()
+        scope.wait_ready(s.scope.arm_timeout_s, s.scope.poll_interval_s)
         t2 = time.perf_counter()
         awg.trigger()
         t3 = time.perf_counter()
         if t is not None:
-            t["upload_ms"] = (t1 - t0) * 1e3
-            t["arm_ms"] = (t2 - t1) * 1e3
+            t["arm_ms"] = t.get("arm_ms", 0.0) + (t2 - t1) * 1e3
             t["trigger_ms"] = (t3 - t2) * 1e3
-
-    def finish_play(self, t: dict[str, float] | None = None) -> np.ndarray:
-        """Wait for the acquisition :meth:`start_play` triggered (``*OPC?``), fetch it (volts)."""
-        s, scope = self.settings, self.scope
-        if scope is None or not scope.is_open:
-            raise ConnectionLost("awg-osc: instruments are not connected")
-        t3 = time.perf_counter()
         scope.wait(s.scope.capture_timeout_s)
         t4 = time.perf_counter()
-        record = scope.fetch_volts()
+        record = scope.fetch_codes()
         t5 = time.perf_counter()
         if t is not None:
             t["capture_ms"] = (t4 - t3) * 1e3
@@ -682,7 +697,7 @@ class AwgOscBackend(ReservoirBackend):
         return record
 
     def _locate(self, record: np.ndarray) -> int:
-        """Preamble start in ``record``, refined near the stored delay."""
+        """Preamble start in ``record`` (volts), refined near the stored delay."""
         lay = self.layout
         start = refine_start(
             record,
@@ -716,6 +731,32 @@ class AwgOscBackend(ReservoirBackend):
         else:
             out = (out - self.dark_volts) * (1.0 / self.peak_volts)
         return out[0] if segments == 1 else out
+
+    def nodes_from_codes(self, codes: np.ndarray, segments: int = 1) -> np.ndarray:
+        """:meth:`nodes_from_record` of the record ``CURVe?`` gave as ``codes``, the same values.
+
+        On the node grid a node state is a function of its codes' integer sum
+        (:mod:`drivers.node_grid`), so the sums are taken of the codes and only the
+        samples the preamble search reads are scaled to volts (a B = 64 record is
+        800,000 samples). Without a grid, :meth:`nodes_from_record` of the volts.
+        """
+        grid = self.node_grid()
+        if grid is None:
+            return self.nodes_from_record(self.scope.volts(codes), segments)
+        lay, s = self.layout, self.settings
+        # refine_start reads no further than the preamble's search window
+        seen = self.delay_samples - lay.template_offset + s.search_window + self._template.size
+        start = self._locate(self.scope.volts(codes[: max(seen, 0)]))
+        sums = extract_segments(codes, start + lay.data_offset, lay.scope_stride, segments,
+                                self.n_nodes, self.scope_spn, self.guard, total=True)  # fmt: skip
+        out = grid.values_of_sums(sums)
+        return out[0] if segments == 1 else out
+
+    @property
+    def last_record(self) -> np.ndarray | None:
+        """The last step's record in volts (float64), None before the first step."""
+        codes = self._last_codes
+        return None if codes is None or self.scope is None else self.scope.volts(codes)
 
     def node_grid(self) -> NodeGrid | None:
         """The exact float32 grid node states lie on (:mod:`drivers.node_grid`) for the
@@ -763,8 +804,9 @@ class AwgOscBackend(ReservoirBackend):
         return self.finish_batch(self.start_batch(U, active))
 
     def start_batch(self, U: np.ndarray, active: Any = None) -> _PendingBatch:
-        """:meth:`respond_batch` up to the trigger: upload, arm, trigger, then return while
-        the instruments play and acquire; :meth:`finish_batch` waits, fetches and extracts.
+        """:meth:`respond_batch` up to the trigger: upload, start arming the scope, then
+        return while it re-arms; :meth:`finish_batch` waits until it is READY, triggers,
+        waits for the acquisition, fetches and extracts.
 
         A timeout or lost link here is not raised: :meth:`finish_batch` retries it.
         """
@@ -824,9 +866,9 @@ class AwgOscBackend(ReservoirBackend):
                 if attempt == 0 and started is not None:
                     if started.failure is not None:
                         raise started.failure
-                    record = self.finish_play(times)
                 else:
-                    record = self.play_and_capture(data, times)
+                    self.start_play(data, times)
+                codes = self._finish_play_codes(times)
                 break
             except (ConnectionLost, InstrumentTimeout) as exc:
                 self._stats["retries"] += 1
@@ -839,9 +881,9 @@ class AwgOscBackend(ReservoirBackend):
                 log.warning("awg-osc: %s; reconnecting (retry %d)", exc, attempt + 1)
                 reconnect_failure = self._reconnect()
         t_ex = time.perf_counter()
-        nodes = self.nodes_from_record(record, segments).reshape(segments, self.n_nodes)
+        nodes = self.nodes_from_codes(codes, segments).reshape(segments, self.n_nodes)
         t_end = time.perf_counter()
-        self.last_record = record
+        self._last_codes = codes
         times["extract_ms"] = (t_end - t_ex) * 1e3
         busy_s += started.busy_s if started is not None else 0.0
         times["step_ms"] = (t_end - t_start + busy_s) * 1e3
@@ -853,7 +895,7 @@ class AwgOscBackend(ReservoirBackend):
         self._run_steps += 1
         every = self.settings.trace_every
         if every and segments == 1 and self.run_path is not None and self._run_steps % every == 0:
-            self._save_trace(record, nodes[0], inputs[0], clipped)
+            self._save_trace(self.last_record, nodes[0], inputs[0], clipped)
         self._episode_step += 1
         return nodes
 

@@ -373,8 +373,11 @@ class DPO72304SX(ScpiInstrument):
 
     def fetch_volts(self, check: bool = True) -> np.ndarray:
         """``CURVe?`` scaled to volts (float64), ``(code - YOFf) * YMUlt + YZEro``."""
+        return self.volts(self.fetch_codes(check))
+
+    def volts(self, codes: np.ndarray) -> np.ndarray:
+        """``CURVe?`` codes scaled to volts (float64) with the cached ``WFMOutpre`` scaling."""
         pre = self.preamble
-        codes = self.fetch_codes(check)
         return (codes.astype(np.float64) - pre.yoff) * pre.ymult + pre.yzero
 
     # -- acquisition -----------------------------------------------------------
@@ -384,7 +387,19 @@ class DPO72304SX(ScpiInstrument):
         Raises:
             InstrumentTimeout: not READY within ``timeout_s``.
         """
+        self.start_arming()
+        self.wait_ready(timeout_s, interval_s)
+
+    def start_arming(self) -> None:
+        """Arm one sequence (``ACQuire:STATE ON``) and return while the scope re-arms."""
         self.write("ACQuire:STATE ON")
+
+    def wait_ready(self, timeout_s: float = 1.0, interval_s: float = 0.0) -> None:
+        """Return once ``TRIGger:STATE?`` is READY (a trigger before that is missed).
+
+        Raises:
+            InstrumentTimeout: not READY within ``timeout_s``.
+        """
         self.poll("TRIGger:STATE?", _is_ready, timeout_s, interval_s)
 
     def wait(self, timeout_s: float = 1.0) -> None:

@@ -69,7 +69,15 @@ class NodeGrid:
 
     def values(self, mean_volts: np.ndarray) -> np.ndarray:
         """Node states (float32) of nodes whose samples average ``mean_volts``."""
-        q = np.clip(self.codes(mean_volts), 0, self.levels - 1)
+        return self._values(self.codes(mean_volts))
+
+    def values_of_sums(self, sums: np.ndarray) -> np.ndarray:
+        """Node states (float32) of nodes whose ``count`` ADC codes sum to ``sums``: the
+        values :meth:`values` gives for their mean in volts."""
+        return self._values(np.asarray(sums, dtype=np.int64) - self.count * self.code_min)
+
+    def _values(self, q: np.ndarray) -> np.ndarray:
+        q = np.clip(q, 0, self.levels - 1)
         return ((q + self.k) * self.step).astype(np.float32)
 
 

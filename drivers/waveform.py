@@ -225,12 +225,20 @@ def extract_nodes(record: np.ndarray, start: int, n_nodes: int, spn: int, guard:
 
 
 def extract_segments(
-    record: np.ndarray, start: int, stride: int, segments: int, n_nodes: int, spn: int, guard: int
+    record: np.ndarray,
+    start: int,
+    stride: int,
+    segments: int,
+    n_nodes: int,
+    spn: int,
+    guard: int,
+    total: bool = False,
 ) -> np.ndarray:
     """:func:`extract_nodes` of ``segments`` segments ``stride`` scope samples apart, at once.
 
     Segment i's nodes start at ``start + i stride``. Returns ``(segments, n_nodes)``
-    float64 volts, each value the same mean as :func:`extract_nodes` gives.
+    float64 volts, each value the same mean as :func:`extract_nodes` gives; with
+    ``total`` the sums instead (int64 for integer codes: exact).
     """
     span = n_nodes * spn
     stop = start + (segments - 1) * stride + span
@@ -246,7 +254,14 @@ def extract_segments(
         strides=(stride * r.itemsize, spn * r.itemsize, r.itemsize),
         writeable=False,
     )
-    return block[:, :, guard : spn - guard].mean(axis=2)
+    if total and r.dtype.kind in "iu" and spn << (8 * r.itemsize) <= 1 << 24:
+        # codes times a 0/1 mask of the central samples: whole numbers below 2^24 add up
+        # exactly in float32 in any order, and the product is one BLAS call
+        mask = np.zeros(spn, dtype=np.float32)
+        mask[guard : spn - guard] = 1.0
+        return np.rint(block.astype(np.float32) @ mask).astype(np.int64)
+    central = block[:, :, guard : spn - guard]
+    return central.sum(axis=2) if total else central.mean(axis=2)
 
 
 def settle_time(

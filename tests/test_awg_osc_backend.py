@@ -180,6 +180,36 @@ def test_configure_step_shutdown_sequence(emu):
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
 
 
+def test_a_step_learns_while_the_scope_re_arms(emu):
+    """start_batch ends with the waveform written and the scope arming, before any poll or
+    trigger (the window the loop's Eq. (4) fills); finish_batch polls until READY, and only
+    then triggers the AWG, so no trigger is missed."""
+    backend = make_backend(emu)
+    backend.open()
+    backend.respond_batch(np.zeros((2, 600)))  # the waveform laid out for two segments
+    a0, s0 = len(emu.awg.command_log), len(emu.scope.command_log)
+    pending = backend.start_batch(np.zeros((2, 600)))
+    assert emu.awg.command_log[a0:][0].startswith('WLISt:WAVeform:DATA "labrl_u"')
+    assert not any(c.startswith("TRIGger:SEQuence") for c in emu.awg.command_log[a0:])
+    deadline = time.monotonic() + 5  # a command is not answered: wait for the server to log it
+    while len(emu.scope.command_log) == s0 and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert emu.scope.command_log[s0:] == ["ACQuire:STATE ON"]
+    time.sleep(2 * emu.scope.arming_time_s)  # Eq. (4) longer than the re-arm: READY at once
+    nodes = backend.finish_batch(pending)
+    assert nodes.shape == (2, 600)
+    assert emu.awg.command_log[-1] == "TRIGger:SEQuence:IMMediate ATRigger"
+    assert emu.scope.command_log[s0:] == [
+        "ACQuire:STATE ON", "TRIGger:STATE?", "*OPC?", "CURVe?", "*ESR?",
+    ]  # fmt: skip
+    s1 = len(emu.scope.command_log)
+    backend.finish_batch(backend.start_batch(np.zeros((2, 600))))  # no pause: poll until READY
+    polls = emu.scope.command_log[s1 + 1 : -3]
+    assert polls and set(polls) == {"TRIGger:STATE?"}
+    assert emu.scope.missed_triggers == 0
+    backend.close()
+
+
 def test_nodes_follow_cos2_of_intended_phase(emu):
     rng = np.random.default_rng(5)
     with make_backend(emu) as backend:

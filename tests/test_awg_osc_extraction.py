@@ -163,3 +163,43 @@ def test_extract_segments_is_extract_nodes_per_segment():
     assert np.array_equal(got, want)
     with pytest.raises(InstrumentError, match="record has"):
         extract_segments(record, 37, 1100, 5, 50, 20, 3)  # the fifth segment runs past the end
+
+
+@pytest.mark.parametrize("dtype", [np.int8, np.int16, np.float64])
+def test_segment_sums_are_exact_sums_of_each_nodes_codes(dtype):
+    """total=True: each node's central samples summed, exactly (int64) for 1- and 2-byte codes
+    (a float32 product inside), the plain float sum otherwise."""
+    info = np.iinfo(dtype) if np.issubdtype(dtype, np.integer) else None
+    rng = np.random.default_rng(2)
+    if info is None:
+        record = rng.normal(size=9000)
+    else:  # extreme codes too: the sums' bounds are what the float32 product must hold
+        record = rng.integers(info.min, info.max + 1, 9000).astype(dtype)
+        record[37 : 37 + 40] = info.min
+    got = extract_segments(record, 37, 1100, 7, 50, 20, 3, total=True)
+    want = np.stack([[record[37 + i * 1100 + k * 20 + 3 : 37 + i * 1100 + k * 20 + 17]
+                      .astype(np.int64 if info else np.float64).sum() for k in range(50)]
+                     for i in range(7)])  # fmt: skip
+    if info is None:
+        assert np.allclose(got, want)
+    else:
+        assert got.dtype == np.int64 and np.array_equal(got, want)
+
+
+def test_nodes_from_codes_are_the_nodes_of_the_volts(emu):
+    """The backend sums each node's codes on the node grid: the node states it took from the
+    record in volts, bit for bit, for one segment and for several."""
+    from tests.test_awg_osc_backend import make_backend
+
+    backend = make_backend(emu)
+    backend.open()
+    rng = np.random.default_rng(3)
+    for rows in (1, 3):
+        backend.respond_batch(rng.uniform(-1, 1, (rows, N)))
+        codes = backend._last_codes
+        volts = backend.last_record
+        assert codes.dtype.kind == "i" and volts.dtype == np.float64
+        assert backend.node_grid() is not None
+        assert np.array_equal(backend.nodes_from_codes(codes, rows),
+                              backend.nodes_from_record(volts, rows))  # fmt: skip
+    backend.close()
