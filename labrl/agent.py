@@ -294,7 +294,8 @@ class FasterUpdate:
     memories out of cache and slows one that fits), so the choice is measured where
     it runs: ``probes`` timed calls of each, in turn, after one untimed warm-up call
     of each (the thread pool's start), then the one with the lowest median for the
-    next ``keep`` calls, then measured again.
+    next ``keep`` calls, then measured again (and whenever :meth:`measure_again` is
+    called: :class:`Readouts` does so each time its memories have doubled).
     """
 
     def __init__(self, *variants: Callable, probes: int = 5, keep: int = 2000):
@@ -306,13 +307,17 @@ class FasterUpdate:
         self._calls = 0  # since the last measurement began
         self.choice: int | None = None  # the index of the variant in use; None while measuring
 
+    def measure_again(self) -> None:
+        """Start a new measurement at the next call (what is fastest may have changed)."""
+        self.choice, self._calls = None, 0
+        self._times = [[] for _ in self.variants]
+
     def __call__(self, *args: Any) -> None:
         if self.choice is not None:
             self.variants[self.choice](*args)
             self._calls += 1
             if self._calls >= self.keep:
-                self.choice, self._calls = None, 0
-                self._times = [[] for _ in self.variants]
+                self.measure_again()
             return
         n = len(self.variants)
         k = self._calls % n
@@ -417,7 +422,8 @@ class Readouts:
         self.memories = self.bank.memories()
         self._index = np.zeros((n_trials, batch), dtype=np.int64)
         self._all = np.arange(n_trials, dtype=np.int64)
-        self._faster: Callable | None = None  # the group update, chosen when two first learn
+        self._faster: FasterUpdate | None = None  # the group update, chosen when two first learn
+        self._stored_bits = 0  # bit length of a learner's stored transitions when last chosen
 
     def learn(self, trials: list[int]) -> list[int]:
         """One minibatch of Eq. (4) for each of ``trials`` (ascending); returns those whose
@@ -478,6 +484,10 @@ class Readouts:
                 # worker gets its share of the cores) may each be faster: measured
                 if self._faster is None:
                     self._faster = FasterUpdate(*self._group_updates())
+                stored = len(self.memories[learners[0]]).bit_length()
+                if stored != self._stored_bits:  # memories twice as full: caches hold less
+                    self._stored_bits = stored
+                    self._faster.measure_again()
                 update = self._faster
             if self.agents[0].varying_step:  # each trial's step from its own minibatch count
                 for i in learners:  # one trial per call: no threads to choose between

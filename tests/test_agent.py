@@ -215,6 +215,11 @@ def test_the_group_update_picks_the_fastest_of_several_variants():
     for j in range(4 + 4 * 2):
         choose(j)
     assert calls == [3, 3, 3, 3] and choose.choice == 2
+    choose.measure_again()  # as Readouts does when its memories have doubled
+    assert choose.choice is None
+    for j in range(4 + 4 * 2):
+        choose(j)
+    assert calls == [6, 6, 6, 6] and choose.choice == 2
     with pytest.raises(ValueError, match="at least two"):
         FasterUpdate(variant(0, 0.0))
 
