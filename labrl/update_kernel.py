@@ -412,7 +412,7 @@ def sequential_update_many(
     :func:`general_update`. Each trial runs the kernel a single trial runs,
     so results are identical. ``touch``: each trial's rows are first loaded
     by :func:`touch_minibatch` (the same weights; faster where the memories
-    are out of cache, ``labrl.agent.FasterUpdate`` measures it); returns the
+    are out of cache, ``labrl.update_choice.FasterUpdate`` measures it); returns the
     touched sum.
     """
     touched = np.float32(0.0)

@@ -169,7 +169,7 @@ def test_the_group_update_runs_the_variant_measured_faster_and_measures_again():
     the warm-ups and probes it keeps to the faster for ``keep`` calls, then measures again."""
     import time
 
-    from labrl.agent import FasterUpdate
+    from labrl.update_choice import FasterUpdate
 
     calls = {"serial": [], "threaded": []}
 
@@ -199,7 +199,7 @@ def test_the_group_update_picks_the_fastest_of_several_variants():
     and the probes in turn, and the fastest is kept, wherever it is in the list."""
     import time
 
-    from labrl.agent import FasterUpdate
+    from labrl.update_choice import FasterUpdate
 
     calls = [0, 0, 0, 0]
 
@@ -229,7 +229,7 @@ def test_a_group_of_trials_measures_each_way_to_run_its_update():
     threaded one, each plain and touching the rows first."""
     import functools
 
-    from labrl.agent import Readouts
+    from labrl.update_choice import group_updates
     from labrl.update_kernel import sequential_update_many, sequential_update_many_parallel
 
     before = numba.get_num_threads()
@@ -237,7 +237,7 @@ def test_a_group_of_trials_measures_each_way_to_run_its_update():
         both = [sequential_update_many, sequential_update_many_parallel]
         for threads, funcs in ((1, both[:1]), (2, both)):
             numba.set_num_threads(threads)
-            ways = Readouts._group_updates()
+            ways = group_updates()
             assert [(w.func, w.keywords) for w in ways] == [
                 (f, {"touch": t}) for f in funcs for t in (False, True)
             ]
