@@ -6,7 +6,7 @@
 steps, each node vector stored once), with float32 node vectors (as ``dde``
 stores them), with uint8 codes of ``sim``'s 8-bit ADC (decoded with one
 multiply-add) and with codes into a level table that is not affine, and for
-16 trials on numba's threads: whether the update is bound by memory
+16 trials on numba's threads and with the rows touched first: whether the update is bound by memory
 bandwidth or by arithmetic (docs/benchmarks.md).
 """
 
@@ -59,8 +59,10 @@ def per_trial_update_us(
     repeats: int = 7,
     codes: bool | str = False,
     parallel: bool = False,
+    touch: bool = False,
 ) -> tuple[float, int]:
-    """(median over ``repeats`` of the per-trial time of one minibatch in us, bank bytes)."""
+    """(median over ``repeats`` of the per-trial time of one minibatch in us, bank bytes);
+    ``touch``: each minibatch's rows loaded first (``update_kernel.touch_minibatch``)."""
     rng = np.random.default_rng(0)
     bank = filled_bank(n_trials, memory, n_nodes, codes)
     weights = rng.uniform(-1e-4, 1e-4, (n_trials, 2, n_nodes)).astype(np.float32)
@@ -69,13 +71,13 @@ def per_trial_update_us(
     opts = options(weights)
     arrays = bank.arrays()
     update = sequential_update_many_parallel if parallel else sequential_update_many
-    update(weights, arrays, index[0], learners, 4e-4, 0.995, opts)  # compile, warm up
+    update(weights, arrays, index[0], learners, 4e-4, 0.995, opts, touch)  # compile, warm up
     calls = max(1, 400 // n_trials)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for i in range(calls):
-            update(weights, arrays, index[i % 20], learners, 4e-4, 0.995, opts)
+            update(weights, arrays, index[i % 20], learners, 4e-4, 0.995, opts, touch)
         times.append((time.perf_counter() - t0) / calls / n_trials * 1e6)
     return float(np.median(times)), bank.nbytes
 
@@ -117,14 +119,17 @@ if __name__ == "__main__":
             f"float32      1 trial  x {memory:4d} transitions: {us:6.1f} us/update, of which "
             f"reading the 512 rows alone {read:6.1f} us ({256 * 2 * 2400 / read / 1e3:.1f} GB/s)"
         )
-    cases = [(t, m, False) for t in (1, 16) for m in (300, 4000)]
+    cases = [(t, m, False, False) for t in (1, 16) for m in (300, 4000)]
+    cases.append((16, 4000, False, True))
     if numba.get_num_threads() > 1:
-        cases.append((16, 4000, True))
+        cases += [(16, 4000, True, False), (16, 4000, True, True)]
     for codes in (False, True, "table"):
-        for n_trials, memory, parallel in cases:
-            us, nbytes = per_trial_update_us(n_trials, memory, codes=codes, parallel=parallel)
+        for n_trials, memory, parallel, touch in cases:
+            us, nbytes = per_trial_update_us(n_trials, memory, codes=codes, parallel=parallel,
+                                             touch=touch)  # fmt: skip
             kind = {False: "float32    ", True: "uint8 codes", "table": "codes table"}[codes]
             how = f", {numba.get_num_threads()} threads" if parallel else ""
+            how += ", rows touched first" if touch else ""
             print(
                 f"{kind} {n_trials:2d} trials x {memory:4d} transitions "
                 f"({nbytes / 2**20:6.1f} MiB{how}): {us:6.1f} us/trial"
