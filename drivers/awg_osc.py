@@ -97,6 +97,8 @@ from drivers.waveform import (
     find_preamble,
     guard_samples,
     refine_start,
+    search_span,
+    segment_code_sums,
 )
 from labrl.backend import ReservoirBackend
 from labrl.errors import InputError, InstrumentError, SafetyError
@@ -743,12 +745,16 @@ class AwgOscBackend(ReservoirBackend):
         grid = self.node_grid()
         if grid is None:
             return self.nodes_from_record(self.scope.volts(codes), segments)
-        lay, s = self.layout, self.settings
-        # refine_start reads no further than the preamble's search window
-        seen = self.delay_samples - lay.template_offset + s.search_window + self._template.size
-        start = self._locate(self.scope.volts(codes[: max(seen, 0)]))
-        sums = extract_segments(codes, start + lay.data_offset, lay.scope_stride, segments,
-                                self.n_nodes, self.scope_spn, self.guard, total=True)  # fmt: skip
+        lay = self.layout
+        lo, hi = search_span(self._template, lay.template_offset, self.delay_samples,
+                             self.settings.search_window)  # fmt: skip
+        # only the samples the preamble search reads in volts (all if they do not fit:
+        # refine_start then names the record's length)
+        start = self._locate(
+            self.scope.volts(codes[:hi] if lo >= 0 and hi <= codes.size else codes)
+        )
+        sums = segment_code_sums(codes, start + lay.data_offset, lay.scope_stride, segments,
+                                 self.n_nodes, self.scope_spn, self.guard)  # fmt: skip
         out = grid.values_of_sums(sums)
         return out[0] if segments == 1 else out
 

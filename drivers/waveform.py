@@ -189,6 +189,12 @@ def find_preamble(
     return k + offset, float(c[k] / norm)
 
 
+def search_span(template: np.ndarray, offset: int, expected: int, window: int) -> tuple[int, int]:
+    """The record samples [lo, hi) :func:`refine_start` reads for a preamble near ``expected``."""
+    lo = expected - offset - window
+    return lo, expected - offset + window + template.size
+
+
 def refine_start(
     record: np.ndarray, template: np.ndarray, offset: int, expected: int, window: int
 ) -> int:
@@ -196,8 +202,7 @@ def refine_start(
 
     The template has zero mean, so a window's own mean needs no removal.
     """
-    lo = expected - offset - window
-    hi = expected - offset + window + template.size
+    lo, hi = search_span(template, offset, expected, window)
     if lo < 0 or hi > record.size:
         raise InstrumentError(
             f"preamble expected at sample {expected} +- {window} lies outside the "
@@ -225,21 +230,39 @@ def extract_nodes(record: np.ndarray, start: int, n_nodes: int, spn: int, guard:
 
 
 def extract_segments(
-    record: np.ndarray,
-    start: int,
-    stride: int,
-    segments: int,
-    n_nodes: int,
-    spn: int,
-    guard: int,
-    total: bool = False,
+    record: np.ndarray, start: int, stride: int, segments: int, n_nodes: int, spn: int, guard: int
 ) -> np.ndarray:
     """:func:`extract_nodes` of ``segments`` segments ``stride`` scope samples apart, at once.
 
     Segment i's nodes start at ``start + i stride``. Returns ``(segments, n_nodes)``
-    float64 volts, each value the same mean as :func:`extract_nodes` gives; with
-    ``total`` the sums instead (int64 for integer codes: exact).
+    float64 volts, each value the same mean as :func:`extract_nodes` gives.
     """
+    block = _segment_block(record, start, stride, segments, n_nodes, spn)
+    return block[:, :, guard : spn - guard].mean(axis=2)
+
+
+def segment_code_sums(
+    codes: np.ndarray, start: int, stride: int, segments: int, n_nodes: int, spn: int, guard: int
+) -> np.ndarray:
+    """The sum of each node's central ``spn - 2 guard`` ADC codes, laid out as
+    :func:`extract_segments` reads them: ``(segments, n_nodes)`` int64, exact."""
+    block = _segment_block(codes, start, stride, segments, n_nodes, spn)
+    if codes.dtype.kind not in "iu":
+        raise TypeError(f"segment_code_sums: integer ADC codes expected, got {codes.dtype}")
+    if spn << (8 * codes.itemsize) > 1 << 24:  # sums could pass 2^24: exact in int64 only
+        return block[:, :, guard : spn - guard].sum(axis=2, dtype=np.int64)
+    # codes times a 0/1 mask of the central samples: whole numbers below 2^24 add up
+    # exactly in float32 in any order, and the product is one BLAS call
+    mask = np.zeros(spn, dtype=np.float32)
+    mask[guard : spn - guard] = 1.0
+    return np.rint(block.astype(np.float32) @ mask).astype(np.int64)
+
+
+def _segment_block(
+    record: np.ndarray, start: int, stride: int, segments: int, n_nodes: int, spn: int
+) -> np.ndarray:
+    """``record``'s segments as a read-only (segments, n_nodes, spn) view; raises if they run
+    past its end."""
     span = n_nodes * spn
     stop = start + (segments - 1) * stride + span
     if start < 0 or stop > record.size or stride < span:
@@ -248,20 +271,12 @@ def extract_segments(
             f"{record.size}; raise scope.record_length or recalibrate"
         )
     r = np.ascontiguousarray(record)
-    block = np.lib.stride_tricks.as_strided(
+    return np.lib.stride_tricks.as_strided(
         r[start:],
         shape=(segments, n_nodes, spn),
         strides=(stride * r.itemsize, spn * r.itemsize, r.itemsize),
         writeable=False,
     )
-    if total and r.dtype.kind in "iu" and spn << (8 * r.itemsize) <= 1 << 24:
-        # codes times a 0/1 mask of the central samples: whole numbers below 2^24 add up
-        # exactly in float32 in any order, and the product is one BLAS call
-        mask = np.zeros(spn, dtype=np.float32)
-        mask[guard : spn - guard] = 1.0
-        return np.rint(block.astype(np.float32) @ mask).astype(np.int64)
-    central = block[:, :, guard : spn - guard]
-    return central.sum(axis=2) if total else central.mean(axis=2)
 
 
 def settle_time(

@@ -18,6 +18,7 @@ from drivers.waveform import (
     find_preamble,
     guard_samples,
     refine_start,
+    segment_code_sums,
 )
 from labrl.errors import InputError, InstrumentError
 from labrl.recipe import ReservoirSection
@@ -165,25 +166,23 @@ def test_extract_segments_is_extract_nodes_per_segment():
         extract_segments(record, 37, 1100, 5, 50, 20, 3)  # the fifth segment runs past the end
 
 
-@pytest.mark.parametrize("dtype", [np.int8, np.int16, np.float64])
-def test_segment_sums_are_exact_sums_of_each_nodes_codes(dtype):
-    """total=True: each node's central samples summed, exactly (int64) for 1- and 2-byte codes
-    (a float32 product inside), the plain float sum otherwise."""
-    info = np.iinfo(dtype) if np.issubdtype(dtype, np.integer) else None
+@pytest.mark.parametrize(("dtype", "spn"), [(np.int8, 20), (np.int16, 20), (np.int16, 300)])
+def test_segment_sums_are_exact_sums_of_each_nodes_codes(dtype, spn):
+    """Each node's central codes summed exactly (int64): 1- and 2-byte codes through a float32
+    product, and in int64 where the sums could pass 2^24 (2-byte codes, 300 samples)."""
+    info = np.iinfo(dtype)
     rng = np.random.default_rng(2)
-    if info is None:
-        record = rng.normal(size=9000)
-    else:  # extreme codes too: the sums' bounds are what the float32 product must hold
-        record = rng.integers(info.min, info.max + 1, 9000).astype(dtype)
-        record[37 : 37 + 40] = info.min
-    got = extract_segments(record, 37, 1100, 7, 50, 20, 3, total=True)
-    want = np.stack([[record[37 + i * 1100 + k * 20 + 3 : 37 + i * 1100 + k * 20 + 17]
-                      .astype(np.int64 if info else np.float64).sum() for k in range(50)]
-                     for i in range(7)])  # fmt: skip
-    if info is None:
-        assert np.allclose(got, want)
-    else:
-        assert got.dtype == np.int64 and np.array_equal(got, want)
+    stride = 55 * spn
+    record = rng.integers(info.min, info.max + 1, 37 + 7 * stride).astype(dtype)
+    record[37 : 37 + 2 * spn] = info.min  # extreme codes: the sums' bounds must hold
+    got = segment_code_sums(record, 37, stride, 7, 50, spn, 3)
+    want = np.stack([[record[37 + i * stride + k * spn + 3 : 37 + i * stride + (k + 1) * spn - 3]
+                      .astype(np.int64).sum() for k in range(50)] for i in range(7)])  # fmt: skip
+    assert got.dtype == np.int64 and np.array_equal(got, want)
+    with pytest.raises(InstrumentError, match="record has"):
+        segment_code_sums(record, 37, stride, 8, 50, spn, 3)
+    with pytest.raises(TypeError, match="integer ADC codes"):
+        segment_code_sums(record.astype(np.float64), 37, stride, 7, 50, spn, 3)
 
 
 def test_nodes_from_codes_are_the_nodes_of_the_volts(emu):
