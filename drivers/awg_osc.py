@@ -86,7 +86,7 @@ from pydantic import (
 from drivers.awg70002a import AMPLITUDE_VPP, AWG70002A
 from drivers.awg_osc_settings import AwgOscSettings, step_half_period
 from drivers.calibration import QUADRATURE_RAD, Calibration, bias_drift_rad
-from drivers.dpo72304sx import DPO72304SX
+from drivers.dpo72304sx import DPO72304SX, WaveformPreamble, codes_to_volts
 from drivers.node_grid import NodeGrid, node_grid
 from drivers.scpi import ConnectionLost, InstrumentTimeout, ScpiError
 from drivers.waveform import (
@@ -191,7 +191,8 @@ class AwgOscBackend(ReservoirBackend):
         #: AWG waveform length limits read at open: LMINimum, LMAXimum, GRANularity.
         self.awg_length_limits: tuple[int, int, int] | None = None
         self._reset_stats()
-        self._last_codes: np.ndarray | None = None  # the last step's record, as CURVe? gave it
+        # the last step's record as CURVe? gave it, and the scaling it came with
+        self._last_codes: tuple[np.ndarray, WaveformPreamble] | None = None
         self.last_start: int | None = None
         # Step and episode counts of the run, for traces/ (kept in get_state for --resume).
         self._run_steps = 0
@@ -761,8 +762,7 @@ class AwgOscBackend(ReservoirBackend):
     @property
     def last_record(self) -> np.ndarray | None:
         """The last step's record in volts (float64), None before the first step."""
-        codes = self._last_codes
-        return None if codes is None or self.scope is None else self.scope.volts(codes)
+        return None if self._last_codes is None else codes_to_volts(*self._last_codes)
 
     def node_grid(self) -> NodeGrid | None:
         """The exact float32 grid node states lie on (:mod:`drivers.node_grid`) for the
@@ -889,7 +889,7 @@ class AwgOscBackend(ReservoirBackend):
         t_ex = time.perf_counter()
         nodes = self.nodes_from_codes(codes, segments).reshape(segments, self.n_nodes)
         t_end = time.perf_counter()
-        self._last_codes = codes
+        self._last_codes = (codes, self.scope.preamble)
         times["extract_ms"] = (t_end - t_ex) * 1e3
         busy_s += started.busy_s if started is not None else 0.0
         times["step_ms"] = (t_end - t_start + busy_s) * 1e3

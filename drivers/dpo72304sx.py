@@ -376,9 +376,8 @@ class DPO72304SX(ScpiInstrument):
         return self.volts(self.fetch_codes(check))
 
     def volts(self, codes: np.ndarray) -> np.ndarray:
-        """``CURVe?`` codes scaled to volts (float64) with the cached ``WFMOutpre`` scaling."""
-        pre = self.preamble
-        return (codes.astype(np.float64) - pre.yoff) * pre.ymult + pre.yzero
+        """``CURVe?`` codes scaled to volts with the cached ``WFMOutpre`` scaling."""
+        return codes_to_volts(codes, self.preamble)
 
     # -- acquisition -----------------------------------------------------------
     def arm(self, timeout_s: float = 1.0, interval_s: float = 0.0) -> None:
@@ -425,6 +424,11 @@ class DPO72304SX(ScpiInstrument):
     def shutdown(self) -> None:
         """Stop any running acquisition (the scope has no outputs to switch off)."""
         self.acquiring = False
+
+
+def codes_to_volts(codes: np.ndarray, pre: WaveformPreamble) -> np.ndarray:
+    """``CURVe?`` codes in volts (float64): ``(code - YOFf) * YMUlt + YZEro``."""
+    return (codes.astype(np.float64) - pre.yoff) * pre.ymult + pre.yzero
 
 
 def _is_ready(reply: str) -> bool:

@@ -195,10 +195,11 @@ def test_nodes_from_codes_are_the_nodes_of_the_volts(emu):
     rng = np.random.default_rng(3)
     for rows in (1, 3):
         backend.respond_batch(rng.uniform(-1, 1, (rows, N)))
-        codes = backend._last_codes
+        codes, _ = backend._last_codes
         volts = backend.last_record
         assert codes.dtype.kind == "i" and volts.dtype == np.float64
         assert backend.node_grid() is not None
         assert np.array_equal(backend.nodes_from_codes(codes, rows),
                               backend.nodes_from_record(volts, rows))  # fmt: skip
     backend.close()
+    assert np.array_equal(backend.last_record, volts)  # kept with its scaling after close
