@@ -36,12 +36,13 @@ class FasterUpdate:
 
     Which is fastest depends on what else the cores do (on 2 cores shared with an
     emulator or other runs the threaded update can be 3x slower, docs/benchmarks.md)
-    and on where the memories live (touching the rows first halves the update of
-    memories out of cache and slows one that fits), so the choice is measured where
-    it runs: ``probes`` timed calls of each, in turn, after one untimed warm-up call
-    of each (the thread pool's start), then the one with the lowest median for the
-    next ``keep`` calls, then measured again (and whenever :meth:`measure_again` is
-    called: :class:`Readouts` does so each time its memories have doubled).
+    and on where the memories live (touching the rows first cut the update of memories
+    out of cache by a quarter to a half, and slowed one in cache and float32 rows), so
+    the choice is measured where it runs: ``probes`` timed calls of each, in turn,
+    after one untimed warm-up call of each (the thread pool's start), then the one
+    with the lowest median for the next ``keep`` calls, then measured again (and
+    whenever :meth:`measure_again` is called: :class:`Readouts` does so each time its
+    memories have doubled).
     """
 
     def __init__(self, *variants: Callable, probes: int = 5, keep: int = 2000):
