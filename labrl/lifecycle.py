@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import signal
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from labrl.errors import DivergenceError, Error, InstrumentError
 from labrl.locks import resource_lock
 from labrl.recipe import Recipe
 from labrl.runs import RunDirectory, storage_error
+from labrl.signals import signals_as_interrupt
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 TrialEpisodeCallback = Callable[[int, dict[str, Any]], None]
@@ -44,49 +44,6 @@ DIVERGED = "the readout weights became NaN/inf"
 
 def _ignore(*args: Any) -> None:
     """The per-episode callback of a run with no progress display."""
-
-
-class Interrupted(KeyboardInterrupt):
-    """Raised by the SIGTERM handler so a terminated run unwinds like Ctrl-C."""
-
-
-@contextmanager
-def sigterm_as_interrupt() -> Iterator[Callable[[], None]]:
-    """While inside, SIGTERM raises :class:`Interrupted` (cleanup runs as for Ctrl-C).
-
-    Yields a check that raises :class:`Interrupted` if a SIGTERM came and its
-    exception was lost: Python drops an exception raised where it lands inside a
-    ``__del__`` (numba's compiler frees LLVM objects there), and the run would go on.
-    """
-    received: list[int] = []
-
-    def handler(signum: int, frame: object) -> None:
-        received.append(signum)
-        raise Interrupted(f"signal {signum}")
-
-    def check() -> None:
-        if received:
-            raise Interrupted(f"signal {received[0]}")
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        yield check
-        return
-    try:
-        yield check
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _checked(on_episode: TrialEpisodeCallback, check: Callable[[], None]) -> TrialEpisodeCallback:
-    """``on_episode`` after ``check``: a lost SIGTERM still ends the run at an episode end."""
-
-    def call(trial: int, row: dict[str, Any]) -> None:
-        check()
-        on_episode(trial, row)
-
-    return call
 
 
 def finish_run(run_dir: Any, recipe: Recipe, status: str, **extra: Any) -> dict[str, Any]:
@@ -177,7 +134,7 @@ def _run(
             owned.enter_context(d.owned())
         for resource in backend.resources():
             owned.enter_context(resource_lock(resource))
-        with sigterm_as_interrupt() as check_signal:
+        with signals_as_interrupt():
             try:
                 backend.open()
                 if create is not None:
@@ -190,7 +147,7 @@ def _run(
                 if len(dirs) == 1:  # where a backend may keep raw records (traces/)
                     backend.run_path = dirs[0].path
                 with progress if progress is not None else nullcontext(_ignore) as on_episode:
-                    summaries = body(backend, dirs, _checked(on_episode, check_signal))
+                    summaries = body(backend, dirs, on_episode)
             except (Exception, KeyboardInterrupt) as exc:
                 status, code, message = _ended_by(exc)
                 if not dirs and not isinstance(exc, Error | KeyboardInterrupt | OSError):

@@ -40,6 +40,7 @@ from labrl.readout import (
 from labrl.recipe import Recipe
 from labrl.replay import stored_levels
 from labrl.runs import RunDirectory, summarise
+from labrl.signals import raise_if_interrupted
 from labrl.task import make_env, reward_threshold, standard_score
 from labrl.trial import (
     UPDATE_RULE,
@@ -84,6 +85,7 @@ def _play(
     active = None if len(running) == n_trials else [t.index for t in running]
 
     while running:
+        raise_if_interrupted()  # a Ctrl-C or SIGTERM whose exception Python dropped
         # -- one step per trial: an episode start, or act (Eq. (3)) and env.step
         stepped = []  # (trial, a_n, r_{n+1}, terminal for Eq. (4), the episode is over)
         for t in running:

@@ -170,7 +170,7 @@ def test_errors_are_one_plain_line_without_markup(out, tmp_path, capsys):
 @pytest.mark.slow
 def test_sigterm_stops_cleanly_and_is_resumable(out):
     proc = subprocess.Popen(
-        labrl_cmd("run", "--episodes", "400", "--out", str(out), "--quiet", *QUICK),
+        labrl_cmd("run", "--episodes", "1000000", "--out", str(out), "--quiet", *QUICK),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -211,20 +211,64 @@ def test_a_lockstep_group_through_train_trials_equals_the_trials_alone(tmp_path)
         assert d.read_summary()["status"] == "completed"
 
 
-def test_a_sigterm_whose_exception_python_drops_still_ends_the_run():
-    """SIGTERM landing in a __del__ (as in numba's compiler): Python drops the Interrupted
-    raised there; the check the run calls at every episode end raises it again."""
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame):
+    """Ctrl-C or SIGTERM landing in a __del__ (as in numba's compiler): Python drops the
+    Interrupted raised there; the check the step loop calls every step raises it again,
+    until the context is left (the handler before it back, nothing left to raise)."""
     import os
     import signal
 
-    from labrl.lifecycle import Interrupted, sigterm_as_interrupt
+    from labrl.signals import Interrupted, raise_if_interrupted, signals_as_interrupt
+
+    signum = getattr(signal, signame)
+    before = signal.getsignal(signum)
 
     class KilledWhileFreed:
         def __del__(self):
-            os.kill(os.getpid(), signal.SIGTERM)  # the handler runs here, its raise is dropped
+            os.kill(os.getpid(), signum)  # the handler runs here, its raise is dropped
 
-    with sigterm_as_interrupt() as check:
-        check()  # nothing received yet
-        KilledWhileFreed()
-        with pytest.raises(Interrupted, match="signal 15"):
-            check()
+    with signals_as_interrupt():
+        with signals_as_interrupt():  # a sweep's, then its run's
+            raise_if_interrupted()  # nothing received yet
+            KilledWhileFreed()
+            with pytest.raises(Interrupted, match=f"signal {int(signum)}"):
+                raise_if_interrupted()
+        raise_if_interrupted()  # the run's context took its signal with it
+    assert signal.getsignal(signum) is before
+    raise_if_interrupted()
+
+
+def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
+    """A SIGTERM whose exception is lost mid-episode ends the run at the next step:
+    status interrupted, exit code 130, the episode it was in not recorded."""
+    import os
+    import signal
+
+    from labrl import loop
+    from labrl.recipe import load_recipe
+
+    recipe = load_recipe(None, ["backend.sim.noise_std=0.0", "run.episodes=50"])
+    steps = []
+
+    def body(backend, run_dir, on_episode):
+        real_finish = backend.finish_batch
+
+        def finish_batch(pending):
+            steps.append(1)
+            if len(steps) == 30:  # inside the first episodes
+
+                class KilledWhileFreed:
+                    def __del__(self):
+                        os.kill(os.getpid(), signal.SIGTERM)
+
+                KilledWhileFreed()
+            return real_finish(pending)
+
+        backend.finish_batch = finish_batch
+        return loop.train(recipe, backend, run_dir, on_episode=on_episode)
+
+    outcome = lifecycle.run_with_cleanup(recipe, tmp_path, body)
+    assert (outcome.code, outcome.status) == (130, "interrupted")
+    assert len(steps) == 30  # no round trip after the one it came in
+    assert outcome.run_dir.read_summary()["status"] == "interrupted"

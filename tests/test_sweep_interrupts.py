@@ -66,7 +66,8 @@ def rows(out: Path) -> list[dict[str, str]]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_stopped_sweep_exits_130_releases_its_lock_and_resumes(tmp_path, sig):
     out = tmp_path / "s"
-    proc = sweep_process(out, "--trials", "2", "--episodes", "5000", "--workers", "0")
+    # episodes enough for hours: a signal the sweep lost shows as a timeout, never as exit 0
+    proc = sweep_process(out, "--trials", "2", "--episodes", "10000000", "--workers", "0")
     wait_for_episodes(proc, out, 3)
     # while it runs, the lock names its holder and refuses a second sweep
     second = CliRunner().invoke(app, ["sweep", "--out", str(out), "--workers", "0", "--quiet"])
@@ -79,7 +80,7 @@ def test_a_stopped_sweep_exits_130_releases_its_lock_and_resumes(tmp_path, sig):
     assert not (out / ".sweep.lock").exists()
     assert [r for r in rows(out) if r["status"] != "completed"] == []  # nothing half-recorded
     # the stopped trial resumes from its state on the same command; the lock can be taken
-    plan = plan_sweep(None, [], out, trials=2, sets=SETS, episodes=5000)
+    plan = plan_sweep(None, [], out, trials=2, sets=SETS, episodes=10000000)
     stopped = plan.trials[0]
     rec = load_recipe(stopped.recipe, stopped.overrides)
     assert trial_module.prepare_run_dir(rec, stopped)[1] == trial_module.RESUME

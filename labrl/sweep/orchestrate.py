@@ -186,7 +186,7 @@ def run_sweep(
         InputError: bad options, another sweep in DIR, DIR holds another sweep;
             nothing is left behind.
     """
-    from labrl.lifecycle import sigterm_as_interrupt
+    from labrl.signals import signals_as_interrupt
 
     check_run_options(plan, lockstep, workers, scheduler)
     out = plan.out
@@ -212,7 +212,7 @@ def run_sweep(
                 return row.get("status") == "completed"
 
             with contextlib.ExitStack() as stack:
-                stack.enter_context(sigterm_as_interrupt())
+                stack.enter_context(signals_as_interrupt())
                 try:
                     client = None
                     if tasks and not sequential:  # connected before the display starts
