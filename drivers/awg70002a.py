@@ -49,6 +49,7 @@ from drivers.scpi import (
 )
 from labrl.errors import InstrumentError, SafetyError
 from labrl.instrument_limits import AWG_LIMITS, AWG_MODEL
+from labrl.signals import signals_held
 
 log = logging.getLogger(__name__)
 
@@ -292,9 +293,17 @@ class AWG70002A(ScpiInstrument):
         session, the same is done once more on a fresh session, within what
         is left of the deadline.
 
+        Ctrl-C and SIGTERM are held until this is done, then delivered
+        (:func:`labrl.signals.signals_held`): a second Ctrl-C cannot stop the
+        sequence half way with an output still on.
+
         Raises:
             OutputNotVerified: the outputs could not be read back as off.
         """
+        with signals_held(f"{self.name}: switching the outputs off"):
+            self._safe_shutdown(verify_timeout_s)
+
+    def _safe_shutdown(self, verify_timeout_s: float) -> None:
         deadline = time.monotonic() + verify_timeout_s
         failures: list[str] = []
         for fresh in (False, True):

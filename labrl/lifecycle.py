@@ -32,7 +32,7 @@ from labrl.errors import DivergenceError, Error, InstrumentError
 from labrl.locks import resource_lock
 from labrl.recipe import Recipe
 from labrl.runs import RunDirectory, storage_error
-from labrl.signals import signals_as_interrupt
+from labrl.signals import signals_as_interrupt, signals_held
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 TrialEpisodeCallback = Callable[[int, dict[str, Any]], None]
@@ -155,8 +155,13 @@ def _run(
                     raise  # a bug before anything was recorded: let it show
             finally:
                 try:
-                    backend.close()  # outputs off before anything else
-                except (Exception, KeyboardInterrupt) as exc:  # e.g. an output not verified off
+                    with signals_held(f"{backend.name}: closing (outputs off)"):
+                        backend.close()  # outputs off before anything else
+                except KeyboardInterrupt as exc:
+                    # a Ctrl-C held while the outputs went off (labrl.signals.signals_held)
+                    if status == "completed":
+                        status, code, message = _ended_by(exc)
+                except Exception as exc:  # e.g. an output not verified off
                     close_message = _ended_by(exc)[2]
                     code = 1 if code in (0, 130) else code
                     message = f"{message}; {close_message}" if message else close_message

@@ -1,18 +1,25 @@
-"""Ctrl-C and SIGTERM as :class:`Interrupted`, and a check that a signal's exception was
-not lost.
+"""Ctrl-C and SIGTERM as :class:`Interrupted`, a check that a signal's exception was not
+lost, and signals held while the instruments are switched off.
 
 Python drops an exception raised where a signal lands inside a ``__del__``
 (numba's compiler frees LLVM objects there; Python prints "Exception ignored")
-and the program goes on as if never stopped. The handler installed here
-records each signal, so :func:`raise_if_interrupted`, which the step loop
-calls once per step, raises it again.
+and the program goes on as if never stopped. The handler installed by
+:func:`signals_as_interrupt` records each signal, so :func:`raise_if_interrupted`,
+which the step loop calls once per step, raises it again.
+
+A second Ctrl-C while the AWG's outputs are being switched off would cut that
+sequence short and could leave an output on: :func:`signals_held` records such
+a signal and delivers it once the sequence is done.
 """
 
 from __future__ import annotations
 
+import logging
 import signal
 from collections.abc import Iterator
 from contextlib import contextmanager
+
+log = logging.getLogger(__name__)
 
 #: The signals received inside each :func:`signals_as_interrupt` now entered, innermost last.
 _received: list[list[int]] = []
@@ -57,3 +64,36 @@ def signals_as_interrupt() -> Iterator[None]:
         for s, h in zip(signums, previous, strict=True):
             signal.signal(s, h)
         _received.remove(received)
+
+
+@contextmanager
+def signals_held(what: str) -> Iterator[None]:
+    """While inside, Ctrl-C and SIGTERM are held, not raised, so that ``what`` (the AWG's
+    output-off sequence) runs to its end; the first one held is then delivered again
+    (``signal.raise_signal``) to the handler that was there before.
+
+    If the body raised, its exception goes on and a held signal is only logged:
+    the body's error (an output not verified off) is the one to report. Outside
+    the main thread nothing can be held and the body just runs. Every path of the
+    body must be bounded (instrument timeouts): it cannot be interrupted.
+    """
+    held: list[int] = []
+
+    def hold(signum: int, frame: object) -> None:
+        if not held:
+            log.warning("%s held until %s is done", signal.Signals(signum).name, what)
+        held.append(signum)
+
+    signums = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) != signal.SIG_IGN]
+    try:
+        previous = [signal.signal(s, hold) for s in signums]
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        for s, h in zip(signums, previous, strict=True):
+            signal.signal(s, h)
+    if held:
+        signal.raise_signal(held[0])

@@ -97,6 +97,32 @@ def test_slow_read_back_past_its_deadline_says_so_but_the_output_is_off(emu):
     awg.close()
 
 
+def test_ctrl_c_during_the_shutdown_waits_for_its_end_then_interrupts(emu):
+    """A Ctrl-C while the sequence waits on a slow read-back is held (labrl.signals):
+    every message of the shutdown is sent and the outputs are verified off, then the
+    KeyboardInterrupt comes."""
+    import os
+    import threading
+
+    awg = playing_awg(emu, timeout_s=3.0)
+    n = len(emu.awg.command_log)
+    emu.awg.faults = FaultConfig(reply_delay_s=0.5)  # the read-back takes a second
+
+    def ctrl_c_once_off_was_sent():
+        if eventually(lambda: "OUTPut1:STATe OFF" in emu.awg.command_log[n:]):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=ctrl_c_once_off_was_sent)
+    sender.start()
+    with pytest.raises(KeyboardInterrupt):
+        awg.safe_shutdown(verify_timeout_s=6.0)
+    sender.join()
+    assert emu.awg.command_log[n:] == SHUTDOWN  # nothing cut short, nothing twice
+    assert not emu.awg.channels[1].output and emu.awg.run_state == 0
+    assert awg.enabled_channels == set()  # read back as off before the interrupt
+    awg.close()
+
+
 def test_dropped_connection_off_is_the_first_message_of_the_fresh_session(emu):
     awg = playing_awg(emu)
     emu.awg.faults = FaultConfig(drop_after_commands=1)
@@ -199,7 +225,7 @@ def test_run_on_an_awg_that_turns_slow_ends_with_exit_1_and_output_off(emu, tmp_
     assert (run_dir / "episodes.csv").exists() and (run_dir / "state").is_dir()
 
 
-def test_ctrl_c_while_an_awg_reply_is_pending_leaves_the_output_off(emu, tmp_path):
+def test_ctrl_c_twice_while_an_awg_reply_is_pending_leaves_the_output_off(emu, tmp_path):
     # replies turn slow (1.5 s) mid-run under a 10 s timeout: the run waits inside a read
     emu.awg.faults = FaultConfig(reply_delay_s=1.5, delay_after_commands=150)
     out = tmp_path / "runs"
@@ -210,12 +236,16 @@ def test_ctrl_c_while_an_awg_reply_is_pending_leaves_the_output_off(emu, tmp_pat
         assert eventually(lambda: len(emu.awg.command_log) > 152, timeout_s=60)
         n = len(emu.awg.command_log)
         proc.send_signal(signal.SIGINT)
+        # an impatient second Ctrl-C while the outputs go off: held until they are off
+        assert eventually(lambda: "OUTPut1:STATe OFF" in emu.awg.command_log[n:], timeout_s=30)
+        proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 130, err.decode()
+    assert "SIGINT held until" in err.decode()  # the user is told why it did not stop at once
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
     log = emu.awg.command_log[n:]
     first_off = log.index("OUTPut1:STATe OFF")

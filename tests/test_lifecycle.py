@@ -272,3 +272,26 @@ def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
     assert (outcome.code, outcome.status) == (130, "interrupted")
     assert len(steps) == 30  # no round trip after the one it came in
     assert outcome.run_dir.read_summary()["status"] == "interrupted"
+
+
+def test_a_signal_held_over_a_section_comes_after_it_unless_the_section_failed():
+    import os
+    import signal
+
+    from labrl.signals import Interrupted, signals_as_interrupt, signals_held
+
+    done = []
+    with signals_as_interrupt():
+        with pytest.raises(Interrupted, match="signal 2"), signals_held("the test's section"):
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGTERM)
+            done.append("the section ran to its end")
+        assert done == ["the section ran to its end"]
+        with signals_held("a quiet section"):  # no signal: nothing delivered
+            done.append("again")
+        with (
+            pytest.raises(ValueError, match="the section's own error"),
+            signals_held("a failing section"),
+        ):
+            os.kill(os.getpid(), signal.SIGTERM)
+            raise ValueError("the section's own error")
