@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 log = logging.getLogger(__name__)
@@ -38,31 +38,40 @@ def raise_if_interrupted() -> None:
 
 
 @contextmanager
-def signals_as_interrupt() -> Iterator[None]:
-    """While inside, Ctrl-C (SIGINT) and SIGTERM raise :class:`Interrupted`, and
-    :func:`raise_if_interrupted` raises it as long as the context is left open.
+def _handling(handler: Callable[[int, object], None]) -> Iterator[None]:
+    """``handler`` for Ctrl-C (SIGINT) and SIGTERM while inside, the handlers before it after.
 
     Outside the main thread signals are left alone. A signal ignored by whoever
     started the process (a non-interactive shell's ``&`` ignores SIGINT) stays ignored.
     """
-    received: list[int] = []
-
-    def handler(signum: int, frame: object) -> None:
-        received.append(signum)
-        raise Interrupted(f"signal {signum}")
-
     signums = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) != signal.SIG_IGN]
     try:
         previous = [signal.signal(s, handler) for s in signums]
     except ValueError:  # not the main thread
         yield
         return
-    _received.append(received)
     try:
         yield
     finally:
         for s, h in zip(signums, previous, strict=True):
             signal.signal(s, h)
+
+
+@contextmanager
+def signals_as_interrupt() -> Iterator[None]:
+    """While inside, Ctrl-C (SIGINT) and SIGTERM raise :class:`Interrupted`, and
+    :func:`raise_if_interrupted` raises it as long as the context is left open."""
+    received: list[int] = []
+
+    def handler(signum: int, frame: object) -> None:
+        received.append(signum)
+        raise Interrupted(f"signal {signum}")
+
+    _received.append(received)
+    try:
+        with _handling(handler):
+            yield
+    finally:
         _received.remove(received)
 
 
@@ -84,16 +93,7 @@ def signals_held(what: str) -> Iterator[None]:
             log.warning("%s held until %s is done", signal.Signals(signum).name, what)
         held.append(signum)
 
-    signums = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) != signal.SIG_IGN]
-    try:
-        previous = [signal.signal(s, hold) for s in signums]
-    except ValueError:  # not the main thread
+    with _handling(hold):
         yield
-        return
-    try:
-        yield
-    finally:
-        for s, h in zip(signums, previous, strict=True):
-            signal.signal(s, h)
     if held:
         signal.raise_signal(held[0])
