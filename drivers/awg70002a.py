@@ -293,7 +293,7 @@ class AWG70002A(ScpiInstrument):
         session, the same is done once more on a fresh session, within what
         is left of the deadline.
 
-        Ctrl-C and SIGTERM are held until this is done, then delivered
+        Ctrl-C, SIGTERM and SIGHUP are held until this is done, then delivered
         (:func:`labrl.signals.signals_held`): a second Ctrl-C cannot stop the
         sequence half way with an output still on.
 

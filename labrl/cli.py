@@ -2,7 +2,7 @@
 
 Exit codes: 0 done, 1 runtime failure (instrument lost, diverged, a full
 disk, a run or instrument owned by another process), 2 bad input (recipe,
-arguments), 130 interrupted (Ctrl-C or SIGTERM). Every error is one plain
+arguments), 130 interrupted (Ctrl-C, SIGTERM or SIGHUP). Every error is one plain
 line on stderr, ``labrl: error: ...`` (no markup: brackets are kept).
 Commands of other packages (``emulate``, ``calibrate``) come in through the
 entry-point group ``labrl.commands``: each entry is ``register(app: typer.Typer)``.

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.text import Text
 
 from labrl.errors import Error
+from labrl.signals import signals_as_interrupt
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -38,12 +39,14 @@ def fail(exc: Error) -> typer.Exit:
 
 
 def reports_errors(fn: F) -> F:
-    """Turn labrl errors into a one-line message and their exit code; Ctrl-C into 130."""
+    """Turn labrl errors into a one-line message and their exit code; Ctrl-C, SIGTERM and a
+    hang-up (SIGHUP) into 130, after every cleanup of the command has run."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            with signals_as_interrupt():  # SIGTERM and SIGHUP too: every finally runs
+                return fn(*args, **kwargs)
         except Error as exc:
             raise fail(exc) from None
         except KeyboardInterrupt:

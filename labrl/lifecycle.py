@@ -9,7 +9,7 @@ trials on one backend (:func:`run_group`); both go through ``_run``:
    is opened or sent;
 2. open the backend, make the run directory if none was given (so an
    instrument that cannot be reached leaves nothing behind), run the body;
-3. on every path (end, exception, Ctrl-C, SIGTERM) close the backend first
+3. on every path (end, exception, Ctrl-C, SIGTERM, SIGHUP) close the backend first
    (outputs off), then write each trial's summary.json and rewards.png, then
    let go of the locks.
 

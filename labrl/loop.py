@@ -85,7 +85,7 @@ def _play(
     active = None if len(running) == n_trials else [t.index for t in running]
 
     while running:
-        raise_if_interrupted()  # a Ctrl-C or SIGTERM whose exception Python dropped
+        raise_if_interrupted()  # a Ctrl-C, SIGTERM or SIGHUP whose exception Python dropped
         # -- one step per trial: an episode start, or act (Eq. (3)) and env.step
         stepped = []  # (trial, a_n, r_{n+1}, terminal for Eq. (4), the episode is over)
         for t in running:

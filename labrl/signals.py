@@ -1,5 +1,11 @@
-"""Ctrl-C and SIGTERM as :class:`Interrupted`, a check that a signal's exception was not
-lost, and signals held while the instruments are switched off.
+"""Ctrl-C, SIGTERM and a hang-up as :class:`Interrupted`, a check that a signal's exception
+was not lost, and signals held while the instruments are switched off.
+
+The three signals that end a lab run: Ctrl-C (SIGINT), SIGTERM (a job
+scheduler, ``kill``) and SIGHUP, the hang-up a closed terminal or a dropped SSH
+session sends, whose default action would end the process with the AWG's
+output on. A signal ignored by whoever started the process (``nohup`` ignores
+SIGHUP, a non-interactive shell's ``&`` SIGINT) stays ignored.
 
 Python drops an exception raised where a signal lands inside a ``__del__``
 (numba's compiler frees LLVM objects there; Python prints "Exception ignored")
@@ -21,12 +27,17 @@ from contextlib import contextmanager
 
 log = logging.getLogger(__name__)
 
+#: The signals handled: SIGINT, SIGTERM and, where the platform has it, SIGHUP.
+SIGNALS: tuple[int, ...] = tuple(
+    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
+)
+
 #: The signals received inside each :func:`signals_as_interrupt` now entered, innermost last.
 _received: list[list[int]] = []
 
 
 class Interrupted(KeyboardInterrupt):
-    """Raised by the handler of Ctrl-C and SIGTERM: a run unwinds as for KeyboardInterrupt."""
+    """Raised by the handler of :data:`SIGNALS`: a run unwinds as for KeyboardInterrupt."""
 
 
 def raise_if_interrupted() -> None:
@@ -39,12 +50,9 @@ def raise_if_interrupted() -> None:
 
 @contextmanager
 def _handling(handler: Callable[[int, object], None]) -> Iterator[None]:
-    """``handler`` for Ctrl-C (SIGINT) and SIGTERM while inside, the handlers before it after.
-
-    Outside the main thread signals are left alone. A signal ignored by whoever
-    started the process (a non-interactive shell's ``&`` ignores SIGINT) stays ignored.
-    """
-    signums = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) != signal.SIG_IGN]
+    """``handler`` for :data:`SIGNALS` while inside, the handlers before it after; outside
+    the main thread signals are left alone, and an ignored signal stays ignored."""
+    signums = [s for s in SIGNALS if signal.getsignal(s) != signal.SIG_IGN]
     try:
         previous = [signal.signal(s, handler) for s in signums]
     except ValueError:  # not the main thread
@@ -59,7 +67,7 @@ def _handling(handler: Callable[[int, object], None]) -> Iterator[None]:
 
 @contextmanager
 def signals_as_interrupt() -> Iterator[None]:
-    """While inside, Ctrl-C (SIGINT) and SIGTERM raise :class:`Interrupted`, and
+    """While inside, Ctrl-C, SIGTERM and SIGHUP raise :class:`Interrupted`, and
     :func:`raise_if_interrupted` raises it as long as the context is left open."""
     received: list[int] = []
 
@@ -77,7 +85,7 @@ def signals_as_interrupt() -> Iterator[None]:
 
 @contextmanager
 def signals_held(what: str) -> Iterator[None]:
-    """While inside, Ctrl-C and SIGTERM are held, not raised, so that ``what`` (the AWG's
+    """While inside, Ctrl-C, SIGTERM and SIGHUP are held, not raised, so that ``what`` (the AWG's
     output-off sequence) runs to its end; the first one held is then delivered again
     (``signal.raise_signal``) to the handler that was there before.
 

@@ -168,7 +168,8 @@ def test_errors_are_one_plain_line_without_markup(out, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_sigterm_stops_cleanly_and_is_resumable(out):
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_sigterm_or_a_hang_up_stops_cleanly_and_is_resumable(out, signame):
     proc = subprocess.Popen(
         labrl_cmd("run", "--episodes", "1000000", "--out", str(out), "--quiet", *QUICK),
         stdout=subprocess.PIPE,
@@ -181,7 +182,7 @@ def test_sigterm_stops_cleanly_and_is_resumable(out):
         if found and len(found[0].read_text().splitlines()) > 5:
             break
         time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(getattr(signal, signame))
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     d = only_run_dir(out)

@@ -209,3 +209,44 @@ def test_a_group_on_instruments_updates_on_one_numba_thread():
     assert numba.get_num_threads() == before
     with update_threads(simulated) as n:
         assert n == before == numba.get_num_threads()
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_a_hang_up_of_the_terminal_leaves_the_group_resumable_and_the_output_off(tmp_path):
+    """A closed terminal or dropped SSH session: SIGHUP to the sweep's process group. Its
+    default action would end the sweep (which owns the instruments) with the AWG output
+    on; labrl.signals answers it as a Ctrl-C: output off, records kept, exit 130."""
+    import os
+
+    out = tmp_path / "sweep"
+    with running_emulator(EmulatorConfig(seed=3)) as emu:
+        args = sweep_args(emu, out, trials=2, episodes=200)
+        proc = subprocess.Popen(
+            labrl_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            start_new_session=True,  # its own process group, as a terminal's job
+        )  # fmt: skip
+        dirs = [out / "trials" / f"base-seed{s}" for s in range(2)]
+        try:
+            deadline = time.monotonic() + 90
+            while not all(len(episodes_of(d)) >= 2 for d in dirs):
+                assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
+                time.sleep(0.1)
+            assert emu.awg.channels[1].output
+            n_sent = len(emu.awg.command_log)
+            os.killpg(proc.pid, signal.SIGHUP)
+            _, err = proc.communicate(timeout=90)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        assert proc.returncode == 130, err.decode()
+        assert "run the same command to resume" in err.decode()
+        assert not emu.awg.channels[1].output and emu.awg.run_state == 0
+        after = emu.awg.command_log[n_sent:]
+        # the step in flight, then the shutdown on the same session: no reconnect
+        assert after[-5:] == [
+            "OUTPut1:STATe OFF", "OUTPut2:STATe OFF", "AWGControl:STOP",
+            "OUTPut1:STATe?", "OUTPut2:STATe?",
+        ] and "*IDN?" not in after  # fmt: skip
+    assert all(2 <= len(episodes_of(d)) < 200 for d in dirs)

@@ -2,7 +2,7 @@
 
 Every check runs before anything is written; bad input found later (a
 scheduler that cannot be reached) removes what this run created. The lock
-is released on every path, Ctrl-C and SIGTERM included.
+is released on every path, Ctrl-C, SIGTERM and SIGHUP included.
 """
 
 from __future__ import annotations
