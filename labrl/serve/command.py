@@ -6,7 +6,6 @@ server is imported only when the command runs.
 
 from __future__ import annotations
 
-import signal
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -39,15 +38,9 @@ def register(app: typer.Typer) -> None:
                 f"labrl: warning: --host {host} is not loopback: anyone who can reach this "
                 "machine can read these runs (there is no login)\n"
             )
-
-        def stop(signum: int, frame: object) -> None:
-            raise KeyboardInterrupt
-
-        previous = signal.signal(signal.SIGTERM, stop)
         sys.stdout.write(f"labrl serve: {server.url} ({folder}); Ctrl-C stops\n")
         sys.stdout.flush()
-        try:
+        try:  # Ctrl-C, SIGTERM and SIGHUP end it as Interrupted (reports_errors)
             server.serve_forever(poll_interval=0.25)
         finally:
             server.server_close()
-            signal.signal(signal.SIGTERM, previous)
