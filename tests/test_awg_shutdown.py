@@ -247,18 +247,23 @@ def test_ctrl_c_twice_while_an_awg_reply_is_pending_leaves_the_output_off(emu, t
     assert proc.returncode == 130, err.decode()
     assert "SIGINT held until" in err.decode()  # the user is told why it did not stop at once
     assert not emu.awg.channels[1].output and emu.awg.run_state == 0
-    log = emu.awg.command_log[n:]
-    first_off = log.index("OUTPut1:STATe OFF")
-    # before the output goes off, only what the client had sent when the signal came:
-    # the AWG logs a message once it has read it, so the step's data write may still be
-    # on its way when the test reads the log, then its error query, waiting for the
-    # slow reply; no message of another step, no reconnect
-    in_flight = log[:first_off]
-    assert len(in_flight) <= 2 and "*IDN?" not in log, log
+    # the shutdown: its five messages in order on one session (a fresh one if the signal
+    # came mid-message), nothing after them. Before it, only what the client had sent when
+    # the signal came: the step's data write and its error query, waiting for the slow
+    # reply. The emulator serves each session on its own thread, so a message of the
+    # interrupted session may be logged after the fresh session's first OFF. No message
+    # of another step, no reconnect (*IDN?).
+    log = emu.awg.session_log[n:]
+    first_off = next(k for k, (_, m) in enumerate(log) if m == "OUTPut1:STATe OFF")
+    off_session = log[first_off][0]
+    shutdown = [m for k, (s, m) in enumerate(log) if s == off_session and k >= first_off]
+    in_flight = [m for k, (s, m) in enumerate(log) if s != off_session or k < first_off]
+    assert shutdown == SHUTDOWN, log
+    assert len(in_flight) <= 2 and "*IDN?" not in [m for _, m in log], log
+    assert all(m.startswith("WLISt:WAVeform:DATA") or m == "SYSTem:ERRor:NEXT?" for m in in_flight)
     if len(in_flight) == 2:
         assert in_flight[0].startswith("WLISt:WAVeform:DATA"), log
         assert in_flight[1] == "SYSTem:ERRor:NEXT?", log
-    assert log[-5:] == SHUTDOWN
 
 
 def test_resource_manager_closed_underneath_a_fresh_session_still_switches_off(emu):
