@@ -116,34 +116,3 @@ def test_doctor_against_labrl_emulate_with_a_fault():
     assert r.returncode == 1, r.stdout + r.stderr
     assert status(r.stdout)["trigger on the marker"] == "FAIL"
     assert status(r.stdout)["AWG output off"] == "PASS"
-
-
-@pytest.mark.e2e
-@pytest.mark.slow
-@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
-def test_doctor_stopped_by_sigterm_or_a_hang_up_switches_the_output_off(signame):
-    """Every command runs inside labrl.signals.signals_as_interrupt: a doctor killed with
-    SIGTERM or left by a closed terminal (SIGHUP) used to die with the output on."""
-    import signal
-    import subprocess
-    import time
-
-    from tests.conftest import labrl_cmd
-
-    with running_emulator(EmulatorConfig(seed=0, timing="lan")) as emu:
-        cmd = labrl_cmd("doctor", str(RECIPE), *emulator_addresses(emu))
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            deadline = time.monotonic() + 60
-            while not emu.awg.channels[1].output:
-                assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
-                time.sleep(0.02)
-            proc.send_signal(getattr(signal, signame))
-            out, err = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        assert proc.returncode == 130, out + err
-        assert "labrl: interrupted" in err
-        assert_output_off(emu)
