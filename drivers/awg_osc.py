@@ -102,6 +102,7 @@ from drivers.waveform import (
 )
 from labrl.backend import ReservoirBackend
 from labrl.errors import InputError, InstrumentError, SafetyError
+from labrl.signals import signals_held
 from labrl.traces import write_trace
 
 log = logging.getLogger(__name__)
@@ -588,20 +589,23 @@ class AwgOscBackend(ReservoirBackend):
         backend switched an output on. Raises
         :class:`~drivers.awg70002a.OutputNotVerified` (an ``InstrumentError``)
         when the output cannot be read back as off; both sessions are
-        released either way.
+        released either way. Ctrl-C, SIGTERM and SIGHUP are held until then
+        (:func:`labrl.signals.signals_held`), so none can land between marking
+        the backend closed and the output off.
         """
         if self._closed:
             return
-        self._closed = True
-        self._opened = False
-        awg, scope = self.awg, self.scope
-        try:
-            if awg is not None and (awg.is_open or awg.enabled_channels):
-                awg.safe_shutdown(self.settings.awg.off_verify_timeout_s)
-        finally:
-            for inst in (awg, scope):
-                if inst is not None:
-                    inst.close()
+        with signals_held("awg-osc: closing (AWG outputs off)"):
+            self._closed = True
+            self._opened = False
+            awg, scope = self.awg, self.scope
+            try:
+                if awg is not None and (awg.is_open or awg.enabled_channels):
+                    awg.safe_shutdown(self.settings.awg.off_verify_timeout_s)
+            finally:
+                for inst in (awg, scope):
+                    if inst is not None:
+                        inst.close()
 
     def reset(self, trials: Sequence[int] | None = None) -> None:
         """Start of an episode of ``trials``: only counted, for trial 0's traces (no feedback)."""

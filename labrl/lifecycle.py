@@ -32,7 +32,7 @@ from labrl.errors import DivergenceError, Error, InstrumentError
 from labrl.locks import resource_lock
 from labrl.recipe import Recipe
 from labrl.runs import RunDirectory, storage_error
-from labrl.signals import signals_as_interrupt, signals_held
+from labrl.signals import signals_as_interrupt
 
 EpisodeCallback = Callable[[dict[str, Any]], None]
 TrialEpisodeCallback = Callable[[int, dict[str, Any]], None]
@@ -155,10 +155,10 @@ def _run(
                     raise  # a bug before anything was recorded: let it show
             finally:
                 try:
-                    with signals_held(f"{backend.name}: closing (outputs off)"):
-                        backend.close()  # outputs off before anything else
+                    backend.close()  # outputs off before anything else
                 except KeyboardInterrupt as exc:
-                    # a Ctrl-C held while the outputs went off (labrl.signals.signals_held)
+                    # a signal the backend held while its outputs went off, delivered after
+                    # (labrl.signals.signals_held), or one that came while it closed
                     if status == "completed":
                         status, code, message = _ended_by(exc)
                 except Exception as exc:  # e.g. an output not verified off

@@ -34,6 +34,8 @@ SIGNALS: tuple[int, ...] = tuple(
 
 #: The signals received inside each :func:`signals_as_interrupt` now entered, innermost last.
 _received: list[list[int]] = []
+#: True while a :func:`signals_held` holds the signals (a nested one then adds nothing).
+_holding = False
 
 
 class Interrupted(KeyboardInterrupt):
@@ -49,17 +51,18 @@ def raise_if_interrupted() -> None:
 
 
 @contextmanager
-def _handling(handler: Callable[[int, object], None]) -> Iterator[None]:
+def _handling(handler: Callable[[int, object], None]) -> Iterator[bool]:
     """``handler`` for :data:`SIGNALS` while inside, the handlers before it after; outside
-    the main thread signals are left alone, and an ignored signal stays ignored."""
+    the main thread signals are left alone, and an ignored signal stays ignored. Yields
+    whether the handler was installed."""
     signums = [s for s in SIGNALS if signal.getsignal(s) != signal.SIG_IGN]
     try:
         previous = [signal.signal(s, handler) for s in signums]
     except ValueError:  # not the main thread
-        yield
+        yield False
         return
     try:
-        yield
+        yield True
     finally:
         for s, h in zip(signums, previous, strict=True):
             signal.signal(s, h)
@@ -91,9 +94,15 @@ def signals_held(what: str) -> Iterator[None]:
 
     If the body raised, its exception goes on and a held signal is only logged:
     the body's error (an output not verified off) is the one to report. Outside
-    the main thread nothing can be held and the body just runs. Every path of the
-    body must be bounded (instrument timeouts): it cannot be interrupted.
+    the main thread nothing can be held and the body just runs. Inside another
+    hold (the backend's close around the AWG's shutdown) the outer one holds, so a
+    signal is logged and delivered once. Every path of the body must be bounded
+    (instrument timeouts): it cannot be interrupted.
     """
+    global _holding
+    if _holding:
+        yield
+        return
     held: list[int] = []
 
     def hold(signum: int, frame: object) -> None:
@@ -101,7 +110,11 @@ def signals_held(what: str) -> Iterator[None]:
             log.warning("%s held until %s is done", signal.Signals(signum).name, what)
         held.append(signum)
 
-    with _handling(hold):
-        yield
+    with _handling(hold) as installed:
+        _holding = installed
+        try:
+            yield
+        finally:
+            _holding = False
     if held:
         signal.raise_signal(held[0])

@@ -211,7 +211,7 @@ def test_a_lockstep_group_through_train_trials_equals_the_trials_alone(tmp_path)
         assert d.read_summary()["status"] == "completed"
 
 
-@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM", "SIGHUP"])
 def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame):
     """Ctrl-C or SIGTERM landing in a __del__ (as in numba's compiler): Python drops the
     Interrupted raised there; the check the step loop calls every step raises it again,
@@ -240,8 +240,8 @@ def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame):
 
 
 def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
-    """A SIGTERM whose exception is lost mid-episode ends the run at the next step:
-    status interrupted, exit code 130, the episode it was in not recorded."""
+    """A SIGTERM whose exception is lost in the third episode ends the run at the next step:
+    status interrupted, exit code 130, no round trip more, the third episode not recorded."""
     import os
     import signal
 
@@ -249,20 +249,22 @@ def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
     from labrl.recipe import load_recipe
 
     recipe = load_recipe(None, ["backend.sim.noise_std=0.0", "run.episodes=50"])
-    steps = []
+    steps = []  # round trips; the one the signal came in
+    sent = []
 
     def body(backend, run_dir, on_episode):
         real_finish = backend.finish_batch
 
         def finish_batch(pending):
             steps.append(1)
-            if len(steps) == 30:  # inside the first episodes
+            if not sent and len(run_dir.read_episodes()) == 2:  # in the third episode
 
                 class KilledWhileFreed:
                     def __del__(self):
                         os.kill(os.getpid(), signal.SIGTERM)
 
                 KilledWhileFreed()
+                sent.append(len(steps))
             return real_finish(pending)
 
         backend.finish_batch = finish_batch
@@ -270,8 +272,9 @@ def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
 
     outcome = lifecycle.run_with_cleanup(recipe, tmp_path, body)
     assert (outcome.code, outcome.status) == (130, "interrupted")
-    assert len(steps) == 30  # no round trip after the one it came in
+    assert sent and len(steps) == sent[0]  # no round trip after the one it came in
     assert outcome.run_dir.read_summary()["status"] == "interrupted"
+    assert len(outcome.run_dir.read_episodes()) == 2
 
 
 def test_a_signal_held_over_a_section_comes_after_it_unless_the_section_failed():
@@ -295,3 +298,28 @@ def test_a_signal_held_over_a_section_comes_after_it_unless_the_section_failed()
         ):
             os.kill(os.getpid(), signal.SIGTERM)
             raise ValueError("the section's own error")
+
+
+def test_a_hold_inside_a_hold_delivers_its_signal_once(caplog):
+    """The backend's close holds around the AWG's own shutdown hold: one warning, and the
+    signal comes when the outer section ends, not the inner."""
+    import logging
+    import os
+    import signal
+
+    from labrl.signals import Interrupted, signals_as_interrupt, signals_held
+
+    order = []
+    with (
+        caplog.at_level(logging.WARNING, logger="labrl.signals"),
+        signals_as_interrupt(),
+        pytest.raises(Interrupted, match="signal 2"),
+        signals_held("the backend's close"),
+    ):
+        with signals_held("the AWG's shutdown"):
+            os.kill(os.getpid(), signal.SIGINT)
+        order.append("after the inner section, still held")
+    assert order == ["after the inner section, still held"]
+    assert [r.getMessage() for r in caplog.records] == [
+        "SIGINT held until the backend's close is done"
+    ]
