@@ -664,9 +664,8 @@ class AwgOscBackend(ReservoirBackend):
         capture the step before. The re-arm (1 ms on the emulator, milliseconds on a
         DPO70000) is the window the caller's Eq. (4) fills (``start_batch``).
         """
-        s, awg, scope, lay = self.settings, self.awg, self.scope, self.layout
-        if awg is None or scope is None or lay is None or not awg.is_open or not scope.is_open:
-            raise ConnectionLost("awg-osc: instruments are not connected")
+        s, lay = self.settings, self.layout
+        awg, scope = self._connected()
         t0 = time.perf_counter()
         awg.upload_waveform(s.awg.waveform, data, start=lay.data_start)
         t1 = time.perf_counter()
@@ -676,6 +675,15 @@ class AwgOscBackend(ReservoirBackend):
             t["upload_ms"] = (t1 - t0) * 1e3
             t["arm_ms"] = (t2 - t1) * 1e3
 
+    def _connected(self) -> tuple[AWG70002A, DPO72304SX]:
+        """Both instruments, their sessions open and the waveform laid out;
+        :class:`ConnectionLost` otherwise (the step then reconnects)."""
+        awg, scope = self.awg, self.scope
+        if (awg is None or scope is None or self.layout is None or not awg.is_open
+                or not scope.is_open):  # fmt: skip
+            raise ConnectionLost("awg-osc: instruments are not connected")
+        return awg, scope
+
     def finish_play(self, t: dict[str, float] | None = None) -> np.ndarray:
         """Wait until the scope :meth:`start_play` armed is READY, trigger the AWG, wait for
         the acquisition (``*OPC?``) and fetch it (volts)."""
@@ -683,9 +691,8 @@ class AwgOscBackend(ReservoirBackend):
 
     def _finish_play_codes(self, t: dict[str, float] | None = None) -> np.ndarray:
         """:meth:`finish_play`, the record as ``CURVe?`` gave its codes."""
-        s, awg, scope = self.settings, self.awg, self.scope
-        if awg is None or scope is None or not awg.is_open or not scope.is_open:
-            raise ConnectionLost("awg-osc: instruments are not connected")
+        s = self.settings
+        awg, scope = self._connected()
         t1 = time.perf_counter()
         scope.wait_ready(s.scope.arm_timeout_s, s.scope.poll_interval_s)
         t2 = time.perf_counter()
