@@ -101,10 +101,10 @@ def lockstep_throughput(
     lock, alone = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
-            order = (_lockstep_rate, _alone_rate) if k % 2 == 0 else (_alone_rate, _lockstep_rate)
+            order = (lockstep_rate, alone_rate) if k % 2 == 0 else (alone_rate, lockstep_rate)
             for fn in order:
                 rate = fn(recipe, seeds, Path(tmp) / f"{fn.__name__}{k}")
-                (lock if fn is _lockstep_rate else alone).append(rate)
+                (lock if fn is lockstep_rate else alone).append(rate)
     return {
         "lockstep": figure(lock, "steps/s"),
         "sequential": figure(alone, "steps/s"),
@@ -112,7 +112,7 @@ def lockstep_throughput(
     }
 
 
-def _lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
+def lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
     """Aggregate steps/s of ``seeds`` trained together (:func:`labrl.loop.train_trials`)."""
     from labrl.loop import make_backend, train_trials, trial_recipe
     from labrl.runs import RunDirectory
@@ -125,7 +125,7 @@ def _lockstep_rate(recipe: Any, seeds: list[int], out: Any) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def _alone_rate(recipe: Any, seeds: list[int], out: Any) -> float:
+def alone_rate(recipe: Any, seeds: list[int], out: Any) -> float:
     """Aggregate steps/s of ``seeds`` trained one after another, each as ``labrl run`` does."""
     from labrl.loop import make_backend, train, trial_recipe
     from labrl.runs import RunDirectory
