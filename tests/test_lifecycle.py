@@ -3,6 +3,8 @@ each trial's summary with its own status, and cleanup errors that never hide the
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -211,8 +213,17 @@ def test_a_lockstep_group_through_train_trials_equals_the_trials_alone(tmp_path)
         assert d.read_summary()["status"] == "completed"
 
 
+@pytest.fixture
+def dropped(monkeypatch):
+    """The types of the exceptions Python drops during the test (raised in a __del__),
+    recorded in place of pytest's warning: the tests check that theirs was dropped."""
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: seen.append(unraisable.exc_type))
+    return seen
+
+
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM", "SIGHUP"])
-def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame):
+def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame, dropped):
     """Ctrl-C or SIGTERM landing in a __del__ (as in numba's compiler): Python drops the
     Interrupted raised there; the check the step loop calls every step raises it again,
     until the context is left (the handler before it back, nothing left to raise)."""
@@ -232,6 +243,7 @@ def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame):
         with signals_as_interrupt():  # a sweep's, then its run's
             raise_if_interrupted()  # nothing received yet
             KilledWhileFreed()
+            assert dropped == [Interrupted]
             with pytest.raises(Interrupted, match=f"signal {int(signum)}"):
                 raise_if_interrupted()
         raise_if_interrupted()  # the run's context took its signal with it
@@ -239,7 +251,7 @@ def test_a_signal_whose_exception_python_drops_still_ends_the_run(signame):
     raise_if_interrupted()
 
 
-def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
+def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path, dropped):
     """A SIGTERM whose exception is lost in the third episode ends the run at the next step:
     status interrupted, exit code 130, no round trip more, the third episode not recorded."""
     import os
@@ -247,6 +259,7 @@ def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
 
     from labrl import loop
     from labrl.recipe import load_recipe
+    from labrl.signals import Interrupted
 
     recipe = load_recipe(None, ["backend.sim.noise_std=0.0", "run.episodes=50"])
     steps = []  # round trips; the one the signal came in
@@ -272,6 +285,7 @@ def test_a_run_whose_interrupt_python_dropped_stops_within_a_step(tmp_path):
 
     outcome = lifecycle.run_with_cleanup(recipe, tmp_path, body)
     assert (outcome.code, outcome.status) == (130, "interrupted")
+    assert dropped == [Interrupted]  # Python dropped it: only the step's check could see it
     assert sent and len(steps) == sent[0]  # no round trip after the one it came in
     assert outcome.run_dir.read_summary()["status"] == "interrupted"
     assert len(outcome.run_dir.read_episodes()) == 2
