@@ -131,3 +131,45 @@ def test_emulate_on_a_port_in_use_exits_2_with_one_line():
             assert r.stderr.strip().splitlines() == [
                 f"labrl: error: {option} {port}: the port is in use on 127.0.0.1"
             ]
+
+
+# -- --cpu: the emulator on one CPU, as instruments have processors of their own ------------
+@pytest.mark.e2e
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux: sched_setaffinity")
+def test_emulate_on_one_cpu_runs_every_thread_there_and_serves():
+    cpu = max(os.sched_getaffinity(0))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", APP, "emulate", "--cpu", str(cpu)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        out = _read_until(proc, r"scope\.resource=\S+", timeout_s=20)
+        assert f"cpu: {cpu}\n" in out
+        scope = re.search(r"DPO72304SX:\s+(TCPIP0::127\.0\.0\.1::\d+::SOCKET)", out).group(1)
+        c = RawClient(scope)
+        assert c.query("*IDN?").split(",")[1] == "DPO72304SX"  # served from that CPU
+        c.close()
+        threads = os.listdir(f"/proc/{proc.pid}/task")
+        assert len(threads) >= 3  # main and both servers at least
+        for tid in threads:
+            assert os.sched_getaffinity(int(tid)) == {cpu}, tid
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_emulate_on_a_cpu_it_may_not_use_exits_2_with_one_line():
+    if not hasattr(os, "sched_setaffinity"):
+        r = _emulate_fails("--cpu", "0")
+        assert r.returncode == 2 and "cannot pin a process" in r.stderr
+        return
+    cpu = max(os.sched_getaffinity(0)) + 1
+    r = _emulate_fails("--cpu", str(cpu))
+    assert r.returncode == 2, r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith(f"labrl: error: --cpu {cpu}: not a CPU this process may run on (")
+    assert "Serving" not in r.stderr and "AWG70002A" not in r.stdout  # refused before serving

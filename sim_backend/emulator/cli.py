@@ -7,8 +7,10 @@ machine, a port in use) end with one line on stderr and exit code 2.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import ipaddress
+import os
 import signal
 import threading
 
@@ -57,6 +59,35 @@ def _bind_error(host: str, awg_port: int, scope_port: int, exc: OSError) -> Inpu
     if exc.errno == errno.EADDRNOTAVAIL:
         return InputError(f"--host {host}: not an address of this machine")
     return InputError(f"cannot listen on {host} (ports {awg_port}, {scope_port}): {exc.strerror}")
+
+
+def _cpu_list(cpus: list[int]) -> str:
+    """``[0, 1, 2, 5]`` as ``0-2,5``."""
+    runs: list[list[int]] = []
+    for c in sorted(cpus):
+        if runs and c == runs[-1][-1] + 1:
+            runs[-1].append(c)
+        else:
+            runs.append([c])
+    return ",".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
+
+
+def _pin_to_cpu(cpu: int) -> None:
+    """Run this process on ``cpu`` only (``sched_setaffinity``): each thread it has (a
+    library's native ones too), and, called before the servers start, every thread
+    started later (servers, digitiser, noise), which inherits it."""
+    if not hasattr(os, "sched_setaffinity"):
+        raise InputError(f"--cpu {cpu}: this system cannot pin a process to one CPU")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise InputError(f"--cpu {cpu}: not a CPU this process may run on ({_cpu_list(allowed)})")
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # no /proc: this thread only
+        threads = [0]
+    for tid in threads:
+        with contextlib.suppress(ProcessLookupError):  # the thread has ended since
+            os.sched_setaffinity(tid, {cpu})
 
 
 def recipe_snippet(awg_resource: str, scope_resource: str) -> str:
@@ -110,6 +141,13 @@ def register(app: typer.Typer) -> None:
         fault: list[str] = typer.Option(  # noqa: B006 - typer reads the default
             [], "--fault", metavar="INSTRUMENT.KIND=ARGS", help=_FAULT_HELP
         ),
+        cpu: int | None = typer.Option(
+            None,
+            min=0,
+            help="Run the emulator on this CPU only (Linux), as the instruments have "
+            "processors of their own; labrl keeps the others (REPRODUCTION.md, Instrument "
+            "time: what it changed on 2 cores).",
+        ),
     ) -> None:
         """Serve an emulated AWG70002A and DPO72304SX (optical bench between them) until Ctrl-C."""
         from . import EmulatorConfig, start_emulator
@@ -132,6 +170,8 @@ def register(app: typer.Typer) -> None:
             bench_faults=bench_faults,
             timing=timing,
         )
+        if cpu is not None:
+            _pin_to_cpu(cpu)
         try:
             emu = start_emulator(config)
         except OSError as exc:
@@ -148,6 +188,8 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"AWG70002A:  {emu.awg_resource}")
             typer.echo(f"DPO72304SX: {emu.scope_resource}")
             typer.echo(f"timing: {timing}, seed: {seed}")
+            if cpu is not None:
+                typer.echo(f"cpu: {cpu}")
             for item in fault:
                 typer.echo(f"fault: {item}")
             typer.echo(recipe_snippet(emu.awg_resource, emu.scope_resource))
