@@ -49,6 +49,17 @@ def episodes_of(run_dir: Path) -> list[int]:
         return [int(r["episode"]) for r in csv.DictReader(f)]
 
 
+def wait_until_each_has(
+    proc: subprocess.Popen, dirs: list[Path], episodes: int, timeout_s: float = 90
+) -> None:
+    """Until every run directory of ``dirs`` has recorded ``episodes`` episodes, the
+    sweep ``proc`` still running."""
+    deadline = time.monotonic() + timeout_s
+    while not all(len(episodes_of(d)) >= episodes for d in dirs):
+        assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
+        time.sleep(0.1)
+
+
 def rows(out: Path) -> list[dict[str, str]]:
     """trials.csv's latest row per seed (a re-run appends rows), by seed."""
     with open(out / "trials.csv", newline="") as f:
@@ -130,10 +141,7 @@ def test_a_killed_group_resumes_and_a_second_owner_is_refused(tmp_path):
         proc = subprocess.Popen(labrl_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         dirs = [out / "trials" / f"base-seed{s}" for s in range(3)]
         try:
-            deadline = time.monotonic() + 90
-            while not all(len(episodes_of(d)) >= 2 for d in dirs):
-                assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
-                time.sleep(0.1)
+            wait_until_each_has(proc, dirs, episodes=2)
             # a second owner of the same instruments: refused, nothing created, nothing sent
             n_awg = len(emu.awg.command_log)
             second = run_labrl(
@@ -228,10 +236,7 @@ def test_a_hang_up_of_the_terminal_leaves_the_group_resumable_and_the_output_off
         )  # fmt: skip
         dirs = [out / "trials" / f"base-seed{s}" for s in range(2)]
         try:
-            deadline = time.monotonic() + 90
-            while not all(len(episodes_of(d)) >= 2 for d in dirs):
-                assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
-                time.sleep(0.1)
+            wait_until_each_has(proc, dirs, episodes=2)
             assert emu.awg.channels[1].output
             n_sent = len(emu.awg.command_log)
             os.killpg(proc.pid, signal.SIGHUP)
