@@ -53,20 +53,20 @@ def measure(
     from labrl.recipe import load_recipe
 
     base = recipe_overrides(backend, episodes)
+    with_eq4, without = load_recipe(None, base), load_recipe(None, [*base, *no_eq4(episodes)])
     ways = {
-        "lockstep": (lockstep_rate, []),
-        "lockstep, no Eq. (4)": (lockstep_rate, no_eq4(episodes)),
-        "one after another": (alone_rate, []),
-        "one after another, no Eq. (4)": (alone_rate, no_eq4(episodes)),
+        "lockstep": (lockstep_rate, with_eq4),
+        "lockstep, no Eq. (4)": (lockstep_rate, without),
+        "one after another": (alone_rate, with_eq4),
+        "one after another, no Eq. (4)": (alone_rate, without),
     }
     seeds = list(range(trials))
     rates: dict[str, list[float]] = {name: [] for name in ways}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
-            order = list(ways.items()) if r % 2 == 0 else list(reversed(ways.items()))
-            for name, (rate, extra) in order:
-                recipe = load_recipe(None, [*base, *extra])
-                rates[name].append(rate(recipe, seeds, Path(tmp) / f"r{r}-{len(rates[name])}"))
+            order = list(enumerate(ways.items()))
+            for k, (name, (rate, recipe)) in order if r % 2 == 0 else reversed(order):
+                rates[name].append(rate(recipe, seeds, Path(tmp) / f"round{r}-way{k}"))
     return rates
 
 

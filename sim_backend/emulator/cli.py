@@ -61,8 +61,8 @@ def _bind_error(host: str, awg_port: int, scope_port: int, exc: OSError) -> Inpu
     return InputError(f"cannot listen on {host} (ports {awg_port}, {scope_port}): {exc.strerror}")
 
 
-def _cpu_list(cpus: list[int]) -> str:
-    """``[0, 1, 2, 5]`` as ``0-2,5``."""
+def _cpu_list(cpus: set[int]) -> str:
+    """``{0, 1, 2, 5}`` as ``0-2,5``."""
     runs: list[list[int]] = []
     for c in sorted(cpus):
         if runs and c == runs[-1][-1] + 1:
@@ -78,7 +78,7 @@ def _pin_to_cpu(cpu: int) -> None:
     started later (servers, digitiser, noise), which inherits it."""
     if not hasattr(os, "sched_setaffinity"):
         raise InputError(f"--cpu {cpu}: this system cannot pin a process to one CPU")
-    allowed = sorted(os.sched_getaffinity(0))
+    allowed = os.sched_getaffinity(0)
     if cpu not in allowed:
         raise InputError(f"--cpu {cpu}: not a CPU this process may run on ({_cpu_list(allowed)})")
     try:
